@@ -1,0 +1,235 @@
+"""State estimator of the SITL flight controller: IMU prediction corrected by delayed position fixes.
+
+The IMU propagates attitude (gyro minus bias), velocity and position (specific force rotated to the
+world, gravity added, accelerometer bias removed). Position fixes (vision from the mocap, or simulated
+GNSS) arrive late and stamped with their capture time: each is compared with the *buffered* estimate at
+that time, as EKF2 fuses on its delayed horizon, and the correction is applied to the present estimate
+and to the buffered history. The correction gains are those of a third-order observer with a triple
+pole (position, velocity, accelerometer bias), per second of fix interval; vision attitude corrects the
+attitude and gyro bias the same way. Without any attitude aiding, the accelerometer's gravity direction
+keeps roll and pitch (a Mahony-style correction, valid near hover).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.geometry import (
+    IDENTITY_WXYZ,
+    cross3,
+    quat_conjugate,
+    quat_from_rotation_vector,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+    quat_to_rotation_vector,
+)
+
+# History kept for delayed fixes: longer than any mocap or GNSS latency the world is configured with.
+# A fix older than the history cannot be fused; it is counted and dropped.
+HISTORY_S = 0.3
+# Position observer pole (rad/s): fast enough to follow the mocap's 120 Hz fixes, slow enough that the
+# IMU, not the fix, carries the motion between them.
+POSITION_POLE_RADPS = 5.0
+# Attitude and gyro-bias correction rates from vision attitude (1/s).
+ATTITUDE_GAIN_PER_S = 2.0
+GYRO_BIAS_GAIN_PER_S = 0.2
+# Tilt correction from the accelerometer's gravity direction when no attitude fix arrives (1/s).
+GRAVITY_TILT_GAIN_PER_S = 0.5
+# Position aiding counts as lost after this long without a fix (s).
+AIDING_TIMEOUT_S = 0.5
+
+
+@dataclass(frozen=True)
+class EstimatorState:
+    """The flight controller's estimate, world frame (x forward, y left, z up)."""
+
+    t_s: float
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    quaternion_wxyz: np.ndarray
+    body_rate_radps: np.ndarray
+    """Bias-corrected gyro, platform frame."""
+    acceleration_mps2: np.ndarray
+    """Estimated acceleration in the world frame, gravity excluded."""
+    position_valid: bool
+    attitude_aided: bool
+
+
+@dataclass(frozen=True)
+class FixMask:
+    """Which parts of a position fix to fuse (EKF2_EV_CTRL bits)."""
+
+    horizontal: bool = True
+    vertical: bool = True
+    yaw: bool = True
+
+    @staticmethod
+    def from_ev_ctrl(bits: int) -> FixMask:
+        return FixMask(horizontal=bool(bits & 1), vertical=bool(bits & 2), yaw=bool(bits & 8))
+
+
+class Estimator:
+    def __init__(
+        self, gravity_m_s2: float, position_m: np.ndarray | None = None, quaternion_wxyz: np.ndarray | None = None
+    ) -> None:
+        self.gravity = np.array([0.0, 0.0, -gravity_m_s2])
+        self.position = np.zeros(3) if position_m is None else np.asarray(position_m, float).copy()
+        self.velocity = np.zeros(3)
+        self.quat = IDENTITY_WXYZ.copy() if quaternion_wxyz is None else np.asarray(quaternion_wxyz, float).copy()
+        self.gyro_bias = np.zeros(3)
+        self.accel_bias_world = np.zeros(3)
+        self.body_rate = np.zeros(3)
+        self.acceleration = np.zeros(3)
+        self.t_s: float | None = None
+        """Time of the last IMU sample; None before the first."""
+        self._last_position_fix_s = -math.inf
+        self._last_attitude_fix_s = -math.inf
+        self._history: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.rejected_stale_fixes = 0
+
+    # --- prediction -----------------------------------------------------------------------------------
+
+    def predict(self, t_s: float, gyro_radps: np.ndarray, accel_mps2: np.ndarray) -> None:
+        """Propagate to `t_s` with one IMU sample (body rates and specific force, platform frame).
+
+        Written on Python floats: it runs for every IMU sample, where numpy's per-call overhead on
+        3- and 4-vectors would cost several times the arithmetic.
+        """
+        dt = 0.0 if self.t_s is None else t_s - self.t_s
+        if dt < 0.0:
+            return  # out of order: the IMU stream never goes back in time
+        self.t_s = t_s
+        self.body_rate = gyro_radps - self.gyro_bias
+        if not self.attitude_aided:
+            self._gravity_tilt_correction(accel_mps2, dt)
+        if dt == 0.0:
+            self._history.append((t_s, self.position, self.velocity, self.quat))
+            return
+        # Attitude: q <- q * exp(omega dt), normalised.
+        w, x, y, z = self.quat.tolist()
+        rx, ry, rz = (self.body_rate * dt).tolist()
+        angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+        c, s = (math.cos(0.5 * angle), math.sin(0.5 * angle) / angle) if angle > 1e-12 else (1.0, 0.5)
+        dw, dx, dy, dz = c, s * rx, s * ry, s * rz
+        w, x, y, z = (
+            w * dw - x * dx - y * dy - z * dz,
+            w * dx + x * dw + y * dz - z * dy,
+            w * dy - x * dz + y * dw + z * dx,
+            w * dz + x * dy - y * dx + z * dw,
+        )
+        n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w * n, x * n, y * n, z * n
+        self.quat = np.array([w, x, y, z])
+        # Specific force to the world frame, gravity added, bias removed.
+        fx, fy, fz = accel_mps2.tolist()
+        ax = (1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - w * z) * fy + 2 * (x * z + w * y) * fz
+        ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz
+        az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz
+        self.acceleration = np.array([ax, ay, az]) + self.gravity - self.accel_bias_world
+        self.position = self.position + (self.velocity + (0.5 * dt) * self.acceleration) * dt
+        self.velocity = self.velocity + self.acceleration * dt
+        self._history.append((t_s, self.position, self.velocity, self.quat))
+        if self._history[0][0] < t_s - HISTORY_S:
+            self._history.pop(0)
+
+    def _gravity_tilt_correction(self, accel_mps2: np.ndarray, dt: float) -> None:
+        norm = float(np.linalg.norm(accel_mps2))
+        g = float(np.linalg.norm(self.gravity))
+        if dt <= 0.0 or not 0.8 * g < norm < 1.2 * g:
+            return  # accelerating hard: the specific force is not the gravity direction
+        up_body = quat_to_matrix(self.quat).T @ np.array([0.0, 0.0, 1.0])
+        error = cross3(accel_mps2 / norm, up_body)
+        self.quat = quat_normalize(
+            quat_multiply(self.quat, quat_from_rotation_vector(-GRAVITY_TILT_GAIN_PER_S * dt * error))
+        )
+
+    # --- corrections -----------------------------------------------------------------------------------
+
+    def _state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Buffered estimate at `t_s`: the last IMU sample not after it, moved on by its velocity to `t_s`
+        (fixes and IMU samples are not on the same time grid). None if `t_s` predates the history.
+
+        Fixes arrive in capture order, so entries older than this one are dropped: no later fix needs them.
+        """
+        for k in range(len(self._history) - 1, -1, -1):
+            t, p, v, q = self._history[k]
+            if t <= t_s + 1e-9:
+                del self._history[:k]
+                return p + v * (t_s - t), v, q
+        return None
+
+    def fuse_position(self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask()) -> bool:
+        """Fuse a delayed position fix; False if it was too old to fuse."""
+        past = self._state_at(capture_time_s)
+        if past is None:
+            self.rejected_stale_fixes += 1
+            return False
+        interval = min(max(capture_time_s - self._last_position_fix_s, 1e-3), 0.1)
+        self._last_position_fix_s = max(self._last_position_fix_s, capture_time_s)
+        error = position_m - past[0]
+        if not mask.horizontal:
+            error[0:2] = 0.0
+        if not mask.vertical:
+            error[2] = 0.0
+        w = POSITION_POLE_RADPS
+        dp, dv = 3.0 * w * interval * error, 3.0 * w * w * interval * error
+        self.accel_bias_world -= w**3 * interval * error
+        self.position = self.position + dp
+        self.velocity = self.velocity + dv
+        self._history = [(t, p + dp, v + dv, q) for t, p, v, q in self._history]
+        return True
+
+    def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
+        """Fuse a delayed attitude fix (platform-to-world quaternion)."""
+        past = self._state_at(capture_time_s)
+        if past is None:
+            self.rejected_stale_fixes += 1
+            return False
+        interval = min(max(capture_time_s - self._last_attitude_fix_s, 1e-3), 0.1)
+        self._last_attitude_fix_s = max(self._last_attitude_fix_s, capture_time_s)
+        error_body = quat_to_rotation_vector(quat_multiply(quat_conjugate(past[2]), quaternion_wxyz))
+        if not use_yaw:
+            R = quat_to_matrix(past[2])
+            up_body = R.T @ np.array([0.0, 0.0, 1.0])
+            error_body = error_body - up_body * float(error_body @ up_body)
+        self.quat = quat_normalize(
+            quat_multiply(self.quat, quat_from_rotation_vector(ATTITUDE_GAIN_PER_S * interval * error_body))
+        )
+        self.gyro_bias -= GYRO_BIAS_GAIN_PER_S * interval * error_body
+        return True
+
+    # --- outputs ----------------------------------------------------------------------------------------
+
+    @property
+    def position_valid(self) -> bool:
+        return self.t_s is not None and self.t_s - self._last_position_fix_s < AIDING_TIMEOUT_S
+
+    @property
+    def attitude_aided(self) -> bool:
+        return self.t_s is not None and self.t_s - self._last_attitude_fix_s < AIDING_TIMEOUT_S
+
+    def state(self) -> EstimatorState:
+        return EstimatorState(
+            t_s=self.t_s if self.t_s is not None else 0.0,
+            position_m=self.position.copy(),
+            velocity_mps=self.velocity.copy(),
+            quaternion_wxyz=self.quat.copy(),
+            body_rate_radps=self.body_rate.copy(),
+            acceleration_mps2=self.acceleration.copy(),
+            position_valid=self.position_valid,
+            attitude_aided=self.attitude_aided,
+        )
+
+    def reset(self, t_s: float, position_m: np.ndarray, quaternion_wxyz: np.ndarray) -> None:
+        """Re-initialise on a pose fix taken at `t_s` (the first fix, or a reset of the aiding source):
+        the state at rest on that pose, which counts as a position and attitude fix."""
+        self.position = np.asarray(position_m, float).copy()
+        self.quat = np.asarray(quaternion_wxyz, float).copy()
+        self.velocity = np.zeros(3)
+        self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
+        self._last_position_fix_s = self._last_attitude_fix_s = t_s
+        self._history = [(self.t_s, self.position, self.velocity, self.quat)]

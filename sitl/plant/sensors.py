@@ -1,0 +1,215 @@
+"""Sensors of the plant, each with its own rate, latency, noise and dropout.
+
+A sensor `capture`s the true state at its sample instants (the scheduler calls it at `rate_hz`) and
+delivers the measurement `latency_s` later through `ready(t)`, stamped with its capture time as the real
+devices stamp theirs. A dropped sample is never delivered. Noise and dropouts come from one seeded
+generator per sensor, so a run is the same run for the same seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+import mujoco
+import numpy as np
+
+from companion.geometry import quat_from_rotation_vector
+from sitl.plant.mjcf import NAMES
+from sitl.plant.plant import Plant
+from sitl.plant.world import (
+    EncoderConfig,
+    ForceSensorConfig,
+    ImuConfig,
+    MocapConfig,
+    SensorChannelConfig,
+    SensorsConfig,
+)
+
+SampleT = TypeVar("SampleT")
+
+
+@dataclass(frozen=True)
+class MocapFrame:
+    """Rigid-body pose as a motion-capture system reports it (world frame)."""
+
+    capture_time_s: float
+    position_m: np.ndarray
+    quaternion_wxyz: np.ndarray
+    """Platform-to-world rotation."""
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    capture_time_s: float
+    gyro_radps: np.ndarray
+    """Body rates, platform frame."""
+    accel_mps2: np.ndarray
+    """Specific force (acceleration minus gravity), platform frame: +g along z_a at rest."""
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """What a sync read of the four servos returns, in SI units after the XM430's quantisation."""
+
+    capture_time_s: float
+    position_rad: np.ndarray
+    velocity_radps: np.ndarray
+    current_a: np.ndarray
+
+
+@dataclass(frozen=True)
+class WrenchSample:
+    """Wrench applied to the tool by its surroundings, in the sensor frame (link 4's axes)."""
+
+    capture_time_s: float
+    force_n: np.ndarray
+    torque_nm: np.ndarray
+
+
+class DelayLine(Generic[SampleT]):
+    """Samples waiting for their delivery time, in capture order."""
+
+    def __init__(self) -> None:
+        self._queue: deque[tuple[float, SampleT]] = deque()
+
+    def push(self, deliver_at_s: float, sample: SampleT) -> None:
+        self._queue.append((deliver_at_s, sample))
+
+    def pop_ready(self, t_s: float) -> list[SampleT]:
+        ready = []
+        while self._queue and self._queue[0][0] <= t_s + 1e-12:
+            ready.append(self._queue.popleft()[1])
+        return ready
+
+
+class _Sensor(Generic[SampleT]):
+    def __init__(self, plant: Plant, config: SensorChannelConfig, rng: np.random.Generator) -> None:
+        self.plant = plant
+        self.config = config
+        self.rng = rng
+        self.line: DelayLine[SampleT] = DelayLine()
+        self.captured = 0
+        self.dropped = 0
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.config.rate_hz
+
+    def capture(self, t_s: float) -> None:
+        self.captured += 1
+        sample = self._measure(t_s)
+        if self.config.dropout_probability > 0.0 and self.rng.random() < self.config.dropout_probability:
+            self.dropped += 1
+            return
+        self.line.push(t_s + self.config.latency_s, sample)
+
+    def ready(self, t_s: float) -> list[SampleT]:
+        return self.line.pop_ready(t_s)
+
+    def _measure(self, t_s: float) -> SampleT:
+        raise NotImplementedError
+
+
+class MocapSensor(_Sensor[MocapFrame]):
+    config: MocapConfig
+
+    def __init__(self, plant: Plant, config: MocapConfig, rng: np.random.Generator) -> None:
+        super().__init__(plant, config, rng)
+        # One draw per sample, scaled per component: position (m), then attitude (rad).
+        self._noise_scale = np.array([config.position_noise_m] * 3 + [math.radians(config.attitude_noise_deg)] * 3)
+
+    def _measure(self, t_s: float) -> MocapFrame:
+        d = self.plant.data
+        noise = self.rng.standard_normal(6) * self._noise_scale
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, d.qpos[3:7], quat_from_rotation_vector(noise[3:6]))
+        return MocapFrame(t_s, d.qpos[0:3] + noise[0:3], quat)
+
+
+class ImuSensor(_Sensor[ImuSample]):
+    config: ImuConfig
+
+    def __init__(self, plant: Plant, config: ImuConfig, rng: np.random.Generator) -> None:
+        super().__init__(plant, config, rng)
+        self.gyro_bias = np.zeros(3)
+        self.accel_bias = np.zeros(3)
+        self._gyro = plant.model.sensor(NAMES.gyro_sensor).adr[0]
+        self._accel = plant.model.sensor(NAMES.accel_sensor).adr[0]
+        root_dt = math.sqrt(self.period_s)
+        # One draw per sample: gyro bias walk, accelerometer bias walk, gyro noise, accelerometer noise.
+        self._noise_scale = np.repeat(
+            [
+                config.gyro_bias_walk_radps_per_sqrt_s * root_dt,
+                config.accel_bias_walk_mps2_per_sqrt_s * root_dt,
+                config.gyro_noise_radps,
+                config.accel_noise_mps2,
+            ],
+            3,
+        )
+
+    def _measure(self, t_s: float) -> ImuSample:
+        noise = self.rng.standard_normal(12) * self._noise_scale
+        self.gyro_bias += noise[0:3]
+        self.accel_bias += noise[3:6]
+        data = self.plant.data.sensordata
+        gyro = data[self._gyro : self._gyro + 3] + self.gyro_bias + noise[6:9]
+        accel = data[self._accel : self._accel + 3] + self.accel_bias + noise[9:12]
+        return ImuSample(t_s, gyro, accel)
+
+
+class JointSensor(_Sensor[JointSample]):
+    """The servos' Present Position / Velocity / Current registers, quantised as the XM430 reports them."""
+
+    config: EncoderConfig
+
+    def __init__(self, plant: Plant, config: EncoderConfig, rng: np.random.Generator) -> None:
+        super().__init__(plant, config, rng)
+        servo = plant.robot.servo
+        self.position_step_rad = 2.0 * math.pi / servo.encoder_counts_per_rev
+        self.velocity_step_radps = 0.229 * 2.0 * math.pi / 60.0  # Present Velocity unit: 0.229 rev/min
+        self.current_step_a = servo.current_unit_a
+        self._noise_scale = np.repeat([config.velocity_noise_radps, config.current_noise_a], 4)
+
+    def _measure(self, t_s: float) -> JointSample:
+        d = self.plant.data
+        noise = (self.rng.standard_normal(8) * self._noise_scale).tolist()
+        p_step, v_step, i_step = self.position_step_rad, self.velocity_step_radps, self.current_step_a
+        position = [round(q / p_step) * p_step for q in d.qpos[7:11].tolist()]
+        velocity = [round((v + n) / v_step) * v_step for v, n in zip(d.qvel[6:10].tolist(), noise[0:4], strict=True)]
+        current = [
+            round((i + n) / i_step) * i_step
+            for i, n in zip(d.act[self.plant.servo_act].tolist(), noise[4:8], strict=True)
+        ]
+        return JointSample(t_s, np.array(position), np.array(velocity), np.array(current))
+
+
+class ForceTorqueSensor(_Sensor[WrenchSample]):
+    config: ForceSensorConfig
+
+    def __init__(self, plant: Plant, config: ForceSensorConfig, rng: np.random.Generator) -> None:
+        super().__init__(plant, config, rng)
+        self._force = plant.model.sensor(NAMES.force_sensor).adr[0]
+        self._torque = plant.model.sensor(NAMES.torque_sensor).adr[0]
+        self._noise_scale = np.repeat([config.force_noise_n, config.torque_noise_nm], 3)
+
+    def _measure(self, t_s: float) -> WrenchSample:
+        data = self.plant.data.sensordata
+        noise = self.rng.standard_normal(6) * self._noise_scale
+        # MuJoCo reports the force the tool exerts on link 4; the sensor reports the load on the tool.
+        force = noise[0:3] - data[self._force : self._force + 3]
+        torque = noise[3:6] - data[self._torque : self._torque + 3]
+        return WrenchSample(t_s, force, torque)
+
+
+class PlantSensors:
+    """The robot's sensors, each seeded from the run's seed."""
+
+    def __init__(self, plant: Plant, config: SensorsConfig, seed: int) -> None:
+        streams = np.random.SeedSequence(seed).spawn(4)
+        self.mocap = MocapSensor(plant, config.mocap, np.random.default_rng(streams[0]))
+        self.imu = ImuSensor(plant, config.imu, np.random.default_rng(streams[1]))
+        self.joints = JointSensor(plant, config.joints, np.random.default_rng(streams[2]))
+        self.force = ForceTorqueSensor(plant, config.force, np.random.default_rng(streams[3]))
