@@ -1,0 +1,165 @@
+"""The `companion` command.
+
+Sub-commands:
+  sim [SCENARIO ...]   simulate scenarios in lockstep (default: the hover and platform-step demo) and
+                       write metrics.json, the recording and figures per run
+  bench sim            measure the lockstep simulation's real-time factor
+
+Exit codes: 0 success, 1 a run failed its own checks or crashed, 2 a usage or configuration mistake
+(the message names the file, line and field).
+
+The simulation sub-commands need the SITL world (`pip install .[sitl]`); they import it only when run,
+so the robot's installation, which has no `sitl`, keeps the rest of the command working.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from companion.yamlconfig import ConfigError
+
+if TYPE_CHECKING:
+    from sitl.run import RunOutput
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+DEFAULT_SCENARIOS = ("hover", "platform-step")
+DEFAULT_OUT = Path("out")
+
+log = logging.getLogger("companion")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="companion", description=__doc__.split("\n\n")[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more detail (-vv: debug)")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    sim = commands.add_parser("sim", help="simulate scenarios in lockstep and write metrics and figures")
+    sim.add_argument(
+        "scenarios",
+        nargs="*",
+        metavar="SCENARIO",
+        help=f"scenario names or YAML files (default: {' '.join(DEFAULT_SCENARIOS)})",
+    )
+    sim.add_argument("--seed", type=int, default=0, help="random seed of the world (default 0)")
+    sim.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default ./out)")
+    sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    sim.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
+
+    bench = commands.add_parser("bench", help="benchmarks that print numbers")
+    bench_kinds = bench.add_subparsers(dest="bench", metavar="BENCH")
+    bench_sim = bench_kinds.add_parser("sim", help="real-time factor of the lockstep simulation")
+    bench_sim.add_argument("--scenario", default="hover", help="scenario to time (default hover)")
+    bench_sim.add_argument("--repeat", type=int, default=3, help="runs to time; the best is reported (default 3)")
+    bench_sim.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if args.command == "sim":
+            return _sim(args)
+        if args.command == "bench" and args.bench == "sim":
+            return _bench_sim(args)
+    except ConfigError as exc:
+        print(f"companion: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:
+        if exc.name in ("sitl", "mujoco"):
+            print("companion: this command needs the SITL world: pip install '.[sitl]'", file=sys.stderr)
+            return EXIT_USAGE
+        raise
+    parser.print_help()
+    return EXIT_USAGE
+
+
+def _progress_bar(total_s: float, label: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total_s,
+        desc=label,
+        unit="sim s",
+        leave=False,
+        disable=not sys.stderr.isatty(),
+        bar_format="{desc}: {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]",
+    )
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from sitl.run import run_scenario
+    from sitl.scenario import load_scenario, shipped_scenarios
+
+    if args.list:
+        for name in shipped_scenarios():
+            print(name)
+        return EXIT_OK
+    names = args.scenarios or list(DEFAULT_SCENARIOS)
+    scenarios = [load_scenario(name) for name in names]  # validate every file before running any
+    outputs = []
+    for scenario in scenarios:
+        folder = args.out / f"{scenario.name}-seed{args.seed}"
+        with _progress_bar(scenario.duration_s, scenario.name) as bar:
+
+            def advance(t: float, bar: Any = bar) -> None:
+                bar.update(t - bar.n)
+
+            outputs.append(run_scenario(scenario, args.seed, folder, progress=advance, figures=not args.no_figures))
+    print(_summary(outputs))
+    diverged = [o.result.scenario.name for o in outputs if o.metrics["platform"]["diverged"]]
+    if diverged:
+        print(f"companion: diverged: {', '.join(diverged)}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def _fmt(value: float | None, unit: str = "", digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _summary(outputs: list[RunOutput]) -> str:
+    header = f"{'scenario':<15}{'ee rms':>10}{'ee max err':>12}{'pf rms':>10}{'x overshoot':>13}{'settle':>9}"
+    header += f"{'tilt max':>10}{'rotor min..max':>17}{'RTF':>7}  output"
+    lines = [header, "-" * len(header)]
+    for o in outputs:
+        m, p, ee = o.metrics, o.metrics["platform"], o.metrics["ee"]
+        lines.append(
+            f"{o.result.scenario.name:<15}{_fmt(ee['rms_error_m'], ' m'):>10}{_fmt(ee['max_error_m'], ' m'):>12}"
+            f"{_fmt(p['rms_error_m'], ' m'):>10}{_fmt(m['ee']['x']['overshoot_pct'], ' %', 1):>13}"
+            f"{_fmt(m['ee']['settling_time_s'], ' s', 2):>9}{_fmt(p['max_tilt_deg'], ' deg', 1):>10}"
+            f"{p['rotor_speed_min_radps']:>8.0f}..{p['rotor_speed_max_radps']:<7.0f}"
+            f"{_fmt(m['compute']['real_time_factor'], '', 1):>7}  {o.folder}"
+        )
+    return "\n".join(lines)
+
+
+def _bench_sim(args: argparse.Namespace) -> int:
+    from sitl.lockstep import LockstepSimulation
+    from sitl.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    factors = []
+    for _ in range(max(1, args.repeat)):
+        result = LockstepSimulation(scenario, args.seed).run()
+        factors.append(result.real_time_factor)
+    best, median = max(factors), sorted(factors)[len(factors) // 2]
+    print(
+        f"lockstep {scenario.name}: {scenario.duration_s:.0f} s simulated, real-time factor best {best:.1f}, "
+        f"median {median:.1f} over {len(factors)} runs (physics 1 kHz, flight controller 250 Hz, "
+        f"arm loop {scenario.companion.rates.arm_hz:.0f} Hz)"
+    )
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""Scenario files: what a simulated run does, in which world, with which companion configuration.
+
+A scenario is a YAML file (`kind: scenario`, `schema_version: 1`); the shipped ones live in
+`sitl/scenarios/` and are named by their file stem (`companion sim hover`).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import pydantic
+
+from companion.control.arm_controller import ArmControllerConfig
+from companion.yamlconfig import ConfigError, StrictModel, load_model
+from sitl.autopilot.params import AutopilotParams
+from sitl.plant.world import WorldConfig
+
+Positive = Annotated[float, pydantic.Field(gt=0.0)]
+NonNegative = Annotated[float, pydantic.Field(ge=0.0)]
+Vec3 = tuple[float, float, float]
+Vec4 = tuple[float, float, float, float]
+
+
+class StartConfig(StrictModel):
+    position_m: Vec3 = (0.0, 0.0, 1.0)
+    """Platform CoM at the start, world frame (m)."""
+    yaw_deg: float = 0.0
+    joints_deg: Vec4 | None = None
+    """Joint angles at the start; None is the home posture q0."""
+    airborne: bool = True
+    """True: hovering, armed, in offboard control. False: standing on the floor, disarmed."""
+
+
+class HolderWaypointConfig(StrictModel):
+    """One entry of the fixed-reference program, relative to the start pose."""
+
+    t_s: NonNegative
+    platform_offset_m: Vec3 = (0.0, 0.0, 0.0)
+    """Platform position relative to the start position, world frame (m)."""
+    yaw_deg: float = 0.0
+    joints_deg: Vec4 | None = None
+    """None: the start posture."""
+    ramp_s: NonNegative = 0.0
+    """Minimum-jerk ramp from the previous entry (s); 0 is a step."""
+
+
+class CompanionRates(StrictModel):
+    planner_hz: Positive = 50.0
+    arm_hz: Annotated[float, pydantic.Field(ge=200.0)] = 200.0
+    """Arm loop: one sync read and one sync write of the four servos per period."""
+    setpoint_hz: Annotated[float, pydantic.Field(ge=50.0)] = 50.0
+    """Offboard setpoint stream to the flight controller (PX4 needs >= 2 Hz; MAVSDK sends 20 Hz)."""
+
+
+class CompanionConfig(StrictModel):
+    planner: Literal["holder"] = "holder"
+    program: Annotated[list[HolderWaypointConfig], pydantic.Field(min_length=1)] = pydantic.Field(
+        default_factory=lambda: [HolderWaypointConfig(t_s=0.0)]
+    )
+    arm: ArmControllerConfig = ArmControllerConfig()
+    rates: CompanionRates = CompanionRates()
+
+
+class Scenario(StrictModel):
+    kind: Literal["scenario"]
+    schema_version: Literal[1]
+    name: str
+    description: str = ""
+    duration_s: Positive
+    metrics_from_s: NonNegative = 0.0
+    """Metrics ignore the run before this time (s)."""
+    start: StartConfig = StartConfig()
+    world: WorldConfig = WorldConfig()
+    autopilot: AutopilotParams = AutopilotParams()
+    companion: CompanionConfig = CompanionConfig()
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios packaged in `sitl/scenarios/`."""
+    folder = resources.files("sitl.scenarios")
+    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name, or a scenario file by path."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return load_model(Scenario, path)
+    if str(name_or_path) not in shipped_scenarios():
+        known = ", ".join(shipped_scenarios())
+        raise ConfigError(path, [f"{name_or_path}: no such scenario (shipped: {known}; or give a YAML file path)"])
+    resource = resources.files("sitl.scenarios").joinpath(f"{name_or_path}.yaml")
+    return load_model(Scenario, f"sitl/scenarios/{name_or_path}.yaml", resource.read_text(encoding="utf-8"))
