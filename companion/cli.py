@@ -3,6 +3,8 @@
 Sub-commands:
   sim [SCENARIO ...]   simulate scenarios in lockstep (default: the hover and platform-step demo) and
                        write metrics.json, the recording and figures per run
+  compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
+  tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
 
 Exit codes: 0 success, 1 a run failed its own checks or crashed, 2 a usage or configuration mistake
@@ -31,6 +33,7 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 DEFAULT_SCENARIOS = ("hover", "platform-step")
+PLANNERS = ("nmpc", "clik", "two-stage", "holder")
 DEFAULT_OUT = Path("out")
 
 log = logging.getLogger("companion")
@@ -49,9 +52,23 @@ def _parser() -> argparse.ArgumentParser:
         help=f"scenario names or YAML files (default: {' '.join(DEFAULT_SCENARIOS)})",
     )
     sim.add_argument("--seed", type=int, default=0, help="random seed of the world (default 0)")
+    sim.add_argument("--planner", choices=PLANNERS, help="run the scenario with this planner instead of its own")
     sim.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default ./out)")
     sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sim.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
+
+    compare = commands.add_parser("compare", help="NMPC against CLIK on the same scenarios and seeds (Table 6)")
+    compare.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="e.g. S3 S4")
+    compare.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds to run (default 0)")
+    compare.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT / "compare", help="output folder (default ./out/compare)"
+    )
+
+    tune = commands.add_parser("tune", help="documented tuning procedures")
+    tune_kinds = tune.add_subparsers(dest="tune", metavar="WHAT")
+    tune_clik = tune_kinds.add_parser("clik", help="CLIK gain minimising the integrated error on S1 over a grid")
+    tune_clik.add_argument("--gains", type=float, nargs="+", default=[0.5, 1.0, 1.25, 1.5, 1.75, 2.0, 3.0, 4.0])
+    tune_clik.add_argument("--seed", type=int, default=0)
 
     bench = commands.add_parser("bench", help="benchmarks that print numbers")
     bench_kinds = bench.add_subparsers(dest="bench", metavar="BENCH")
@@ -71,6 +88,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sim(args)
         if args.command == "bench" and args.bench == "sim":
             return _bench_sim(args)
+        if args.command == "compare":
+            return _compare(args)
+        if args.command == "tune" and args.tune == "clik":
+            return _tune_clik(args)
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -98,7 +119,7 @@ def _progress_bar(total_s: float, label: str) -> Any:
 
 def _sim(args: argparse.Namespace) -> int:
     from sitl.run import run_scenario
-    from sitl.scenario import load_scenario, shipped_scenarios
+    from sitl.scenario import load_scenario, shipped_scenarios, with_planner
 
     if args.list:
         for name in shipped_scenarios():
@@ -106,9 +127,11 @@ def _sim(args: argparse.Namespace) -> int:
         return EXIT_OK
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     scenarios = [load_scenario(name) for name in names]  # validate every file before running any
+    if args.planner:
+        scenarios = [with_planner(s, args.planner) for s in scenarios]
     outputs = []
     for scenario in scenarios:
-        folder = args.out / f"{scenario.name}-seed{args.seed}"
+        folder = args.out / f"{scenario.name}-{scenario.companion.planner}-seed{args.seed}"
         with _progress_bar(scenario.duration_s, scenario.name) as bar:
 
             def advance(t: float, bar: Any = bar) -> None:
@@ -141,6 +164,25 @@ def _summary(outputs: list[RunOutput]) -> str:
             f"{_fmt(m['compute']['real_time_factor'], '', 1):>7}  {o.folder}"
         )
     return "\n".join(lines)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from sitl.experiments import compare
+
+    _, markdown, _ = compare(args.scenarios, args.seeds, args.out, progress=lambda text: log.info("running %s", text))
+    print(markdown)
+    print(f"saved {args.out / 'comparison.md'} and {args.out / 'comparison.json'}")
+    return EXIT_OK
+
+
+def _tune_clik(args: argparse.Namespace) -> int:
+    from sitl.experiments import tune_clik_gain
+
+    best, results = tune_clik_gain(args.gains, seed=args.seed, progress=lambda text: log.info("S1 with %s", text))
+    print("CLIK gain K (1/s)   integrated |p_e - p_e,d| on S1 (m s)")
+    for gain, iae in results:
+        print(f"{gain:>17.2f}   {iae:.4f}{'   <- best' if gain == best else ''}")
+    return EXIT_OK
 
 
 def _bench_sim(args: argparse.Namespace) -> int:

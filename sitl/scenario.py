@@ -12,7 +12,8 @@ from typing import Annotated, Literal
 
 import pydantic
 
-from companion.control.arm_controller import ArmControllerConfig
+from companion.control.core import ControlCoreConfig, PlannerName
+from companion.control.nmpc.config import NmpcConfig
 from companion.yamlconfig import ConfigError, StrictModel, load_model
 from sitl.autopilot.params import AutopilotParams
 from sitl.plant.world import WorldConfig
@@ -46,21 +47,48 @@ class HolderWaypointConfig(StrictModel):
     """Minimum-jerk ramp from the previous entry (s); 0 is a step."""
 
 
+class TargetConfig(StrictModel):
+    """One end-effector target of the mission, from `t_s` on, relative to the tool's start position."""
+
+    t_s: NonNegative
+    ee_offset_m: Vec3
+    """Target minus the end effector's position at the start, world frame (m)."""
+
+
 class CompanionRates(StrictModel):
-    planner_hz: Positive = 50.0
+    planner_hz: Positive = 20.0
+    """Rate of the fixed-reference holder's plan records (its references are evaluated at the arm and
+    setpoint rates); the NMPC and the baselines plan at their own sample time."""
     arm_hz: Annotated[float, pydantic.Field(ge=200.0)] = 200.0
     """Arm loop: one sync read and one sync write of the four servos per period."""
     setpoint_hz: Annotated[float, pydantic.Field(ge=50.0)] = 50.0
     """Offboard setpoint stream to the flight controller (PX4 needs >= 2 Hz; MAVSDK sends 20 Hz)."""
 
 
-class CompanionConfig(StrictModel):
-    planner: Literal["holder"] = "holder"
+class CompanionConfig(ControlCoreConfig):
+    """The companion's configuration for a run: the control core's, plus what the mission says."""
+
+    planner: PlannerName = "holder"
     program: Annotated[list[HolderWaypointConfig], pydantic.Field(min_length=1)] = pydantic.Field(
         default_factory=lambda: [HolderWaypointConfig(t_s=0.0)]
     )
-    arm: ArmControllerConfig = ArmControllerConfig()
+    """Fixed-reference program, used by the `holder` planner."""
+    targets: list[TargetConfig] = pydantic.Field(default_factory=list)
+    """End-effector targets, used by the `nmpc`, `clik` and `two-stage` planners."""
+    nmpc: NmpcConfig = NmpcConfig()
     rates: CompanionRates = CompanionRates()
+    wall_known: bool = True
+    """The mission knows the wall's pose (the NMPC keeps its ducts away from it, the admittance acts
+    along its normal); otherwise the NMPC uses the target plane, as the paper does."""
+
+    @pydantic.model_validator(mode="after")
+    def _targets_for_planners(self) -> CompanionConfig:
+        if self.planner != "holder" and not self.targets:
+            raise ValueError(f"planner {self.planner!r} needs at least one entry in companion.targets")
+        times = [t.t_s for t in self.targets]
+        if times != sorted(times):
+            raise ValueError("companion.targets must be in time order")
+        return self
 
 
 class Scenario(StrictModel):
@@ -93,3 +121,14 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ConfigError(path, [f"{name_or_path}: no such scenario (shipped: {known}; or give a YAML file path)"])
     resource = resources.files("sitl.scenarios").joinpath(f"{name_or_path}.yaml")
     return load_model(Scenario, f"sitl/scenarios/{name_or_path}.yaml", resource.read_text(encoding="utf-8"))
+
+
+def with_planner(scenario: Scenario, planner: str) -> Scenario:
+    """The same scenario run by another planner (validated anew, so a holder-only scenario is refused)."""
+    data = scenario.model_dump()
+    data["companion"]["planner"] = planner
+    try:
+        return Scenario.model_validate(data)
+    except pydantic.ValidationError as exc:
+        problems = [f"{scenario.name}: {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()]
+        raise ConfigError(scenario.name, problems) from None

@@ -1,9 +1,9 @@
 """Multi-rate scheduler in simulated time.
 
-Tasks run at their own rates on the physics tick grid: a task due at time t runs on the first tick at
-or after t, in the order the tasks were added (so sensors can sample before the controllers that read
-them). Due times are computed from the task's count, never accumulated, so a 120 Hz task on a 1 kHz
-grid stays on its schedule over any run length. Nothing here reads a clock.
+Tasks run at their own rates on the physics tick grid: a task due at time t runs on the first tick
+at or after t, by their `order` and then in the order they were added (so sensors sample before the
+controllers that read them). Due times are computed from the task's count, never accumulated, so a
+120 Hz task on a 1 kHz grid stays on its schedule over any run length. Nothing here reads a clock.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ class _Task:
     period_s: float
     phase_s: float
     callback: Callable[[float], None]
+    order: int
     runs: int = 0
     next_tick: int = 0
 
@@ -36,11 +37,15 @@ class MultiRateScheduler:
     def t_s(self) -> float:
         return self.tick * self.dt_s
 
-    def every(self, name: str, rate_hz: float, callback: Callable[[float], None], phase_s: float = 0.0) -> None:
-        """Run `callback(t)` at `rate_hz`, first at `phase_s`."""
-        task = _Task(name, 1.0 / rate_hz, phase_s, callback)
+    def every(
+        self, name: str, rate_hz: float, callback: Callable[[float], None], phase_s: float = 0.0, order: int = 50
+    ) -> None:
+        """Run `callback(t)` at `rate_hz`, first at `phase_s`. Tasks due on the same tick run by `order`
+        (lower first), then in the order they were added."""
+        task = _Task(name, 1.0 / rate_hz, phase_s, callback, order)
         task.next_tick = self._tick_at(phase_s)
         self._tasks.append(task)
+        self._tasks.sort(key=lambda t: t.order)  # stable: insertion order within an order
 
     def _tick_at(self, t_s: float) -> int:
         return max(self.tick, math.ceil((t_s - _EPS_S) / self.dt_s))

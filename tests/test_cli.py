@@ -28,7 +28,7 @@ def test_sim_writes_metrics_recording_and_figures(tmp_path: Path) -> None:
     )
     done = _run("sim", str(scenario), "--seed", "3", "--out", str(tmp_path / "out"))
     assert done.returncode == 0, done.stderr
-    folder = tmp_path / "out" / "platform-step-seed3"
+    folder = tmp_path / "out" / "platform-step-holder-seed3"
     metrics = json.loads((folder / "metrics.json").read_text())
     assert metrics.keys() >= METRICS_KEYS
     assert metrics["seed"] == 3 and metrics["ee"]["x"]["overshoot_pct"] is not None

@@ -108,7 +108,10 @@ def test_force_sensor_in_closed_loop_reads_stiffness_times_penetration() -> None
     the sensor's force along the wall normal is k x the true penetration (E18) within 5 %."""
     base = load_scenario("wall-hover")
     wall = base.world.wall.model_copy(update={"point_m": (0.374, 0.0, 0.0)})  # 2 cm behind the tool at q0
-    scenario = base.model_copy(update={"world": base.world.model_copy(update={"wall": wall}), "duration_s": 5.0})
+    companion = base.companion.model_copy(update={"admittance_enabled": False})  # hold the tool in, no yield
+    scenario = base.model_copy(
+        update={"world": base.world.model_copy(update={"wall": wall}), "duration_s": 5.0, "companion": companion}
+    )
     rec = LockstepSimulation(scenario, seed=0).run().recording
     force, penetration = rec.column("contact", "normal_force_n"), rec.column("contact", "true_penetration_m")
     pressed = (penetration > 2e-4) & (rec.time("contact") > 2.0)
@@ -121,6 +124,7 @@ def test_holder_program_offsets_are_relative_to_the_start() -> None:
     scenario = load_scenario("platform-step").model_copy(update={"duration_s": 0.5})
     scenario = scenario.model_copy(update={"start": scenario.start.model_copy(update={"position_m": (1.0, 2.0, 1.5)})})
     sim = LockstepSimulation(scenario, seed=0)
-    program = sim.planner.program
+    assert sim.core.holder is not None
+    program = sim.core.holder.program
     np.testing.assert_allclose(program[1].platform_position_m, [1.5, 2.0, 1.5])
     assert isinstance(scenario.companion.program[0], HolderWaypointConfig)

@@ -44,6 +44,8 @@ def test_forward_kinematics_matches_the_dh_chain(model: RobotModel, robot: Robot
         R = dh.rpy_matrix(*xi[3:6])
         expected = xi[0:3] + R @ dh.end_effector_position(robot.arm, xi[6:])
         np.testing.assert_allclose(model.ee_position(xi), expected, atol=1e-12)
+        # The force-sensor frame has link 4's axes.
+        np.testing.assert_allclose(model.ee_rotation(xi), R @ dh.link_frames(robot.arm, xi[6:])[-1][:3, :3], atol=1e-12)
 
 
 def test_jacobian_matches_finite_differences(model: RobotModel, robot: RobotDescription) -> None:

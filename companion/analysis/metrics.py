@@ -14,6 +14,10 @@ than 1 mm, and runs to the next change or the end of the run):
   maximum over segments is reported;
 - settling time: time after which |p_e - p_e,d| stays within 0.02 m, from the segment start; the
   maximum over segments is reported;
+- hold fluctuation (not in the definitions page): the peak-to-peak of p_e,a from the segment's settling
+  time to its end, the maximum over segments. The maximum fluctuation from arrival necessarily
+  includes the last stretch of the approach (at least the arrival band, 5 cm of a 0.5 m step); the
+  hold fluctuation is how still the tool is once there, which is what a reader of Table 6 may expect;
 - RMS tracking error of |p_e - p_e,d| over the whole run.
 Safety bounds (the Table 4 limits) are checked on the references the planner commanded (the `plan`
 channel holds one row per planner update), since those are what a planner promises; accelerations are
@@ -106,7 +110,7 @@ def _segment_metrics(t: np.ndarray, ee: np.ndarray, seg: Segment) -> dict[str, A
         settling_s = float(ts[outside[-1] + 1] - seg.start_s)
     else:
         settling_s = math.nan
-    overshoot, fluctuation = {}, {}
+    overshoot, fluctuation, hold = {}, {}, {}
     for a, axis in enumerate(AXES):
         step = float(seg.step_m[a])
         if abs(step) >= OVERSHOOT_MIN_STEP_M:
@@ -116,7 +120,15 @@ def _segment_metrics(t: np.ndarray, ee: np.ndarray, seg: Segment) -> dict[str, A
             overshoot[axis] = math.nan
         after = ps[ts >= seg.start_s + arrival_s, a] if math.isfinite(arrival_s) else np.array([])
         fluctuation[axis] = float(after.max() - after.min()) if len(after) else math.nan
-    return {"arrival_s": arrival_s, "settling_s": settling_s, "overshoot_pct": overshoot, "fluctuation_m": fluctuation}
+        held = ps[ts >= seg.start_s + settling_s, a] if math.isfinite(settling_s) else np.array([])
+        hold[axis] = float(held.max() - held.min()) if len(held) else math.nan
+    return {
+        "arrival_s": arrival_s,
+        "settling_s": settling_s,
+        "overshoot_pct": overshoot,
+        "fluctuation_m": fluctuation,
+        "hold_fluctuation_m": hold,
+    }
 
 
 def _nanmax(values: list[float]) -> float:
@@ -137,6 +149,7 @@ def end_effector_metrics(recording: Recording, from_s: float = 0.0) -> dict[str,
         result[axis] = {
             "max_fluctuation_m": _none_if_nan(_nanmax([m["fluctuation_m"][axis] for m in per_segment])),
             "overshoot_pct": _none_if_nan(_nanmax([m["overshoot_pct"][axis] for m in per_segment])),
+            "hold_fluctuation_m": _none_if_nan(_nanmax([m["hold_fluctuation_m"][axis] for m in per_segment])),
         }
     error = np.linalg.norm(ee - target, axis=1)
     result["rms_error_m"] = _none_if_nan(float(np.sqrt(np.mean(error**2)))) if len(error) else None

@@ -57,16 +57,23 @@ class FixedReferenceHolder:
             model.ee_position(np.concatenate([w.platform_position_m, [0.0, 0.0, w.yaw_rad], w.joints_rad]))
             for w in program
         ]
+        self._held: tuple[int, Plan] | None = None
 
     def plan(self, t_s: float) -> Plan:
         k = max(0, bisect.bisect_right(self._times, t_s) - 1)
         goal = self.program[k]
+        if t_s - goal.t_s >= goal.ramp_s:  # holding: the same plan until the next waypoint
+            if self._held is None or self._held[0] != k:
+                self._held = (k, self._ramp(k, goal, goal.ramp_s))
+            return self._held[1]
+        return self._ramp(k, goal, t_s - goal.t_s)
+
+    def _ramp(self, k: int, goal: HolderWaypoint, elapsed: float) -> Plan:
         start = self.program[k - 1] if k > 0 else goal
-        elapsed = t_s - goal.t_s
         start_pose = np.concatenate([start.platform_position_m, [start.yaw_rad], start.joints_rad])
         goal_pose = np.concatenate([goal.platform_position_m, [goal.yaw_rad], goal.joints_rad])
         pose, rate, accel = min_jerk(start_pose, goal_pose, elapsed, goal.ramp_s)
-        platform = PlatformSetpoint(position_m=pose[0:3], yaw_rad=float(pose[3]), velocity_mps=rate[0:3])
+        platform = PlatformSetpoint(pose[0:3], float(pose[3]), rate[0:3], accel[0:3], float(rate[3]))
         joints = JointReference(pose[4:8], rate[4:8], accel[4:8])
         return Plan(platform, joints, self._ee_targets[k].copy())
 

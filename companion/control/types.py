@@ -3,7 +3,7 @@ simulation). Frames: world x forward, y left, z up; units in the field names."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -17,6 +17,10 @@ class PlatformSetpoint:
     yaw_rad: float
     velocity_mps: np.ndarray
     """Velocity feed-forward, world frame (m/s)."""
+    acceleration_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Acceleration feed-forward, world frame (m/s^2): lets the flight controller tilt when the plan
+    accelerates instead of waiting for a velocity error."""
+    yaw_rate_radps: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -149,6 +149,12 @@ class RobotModel:
         pin.framesForwardKinematics(self.model, self.data, self.configuration_from_xi(xi))
         return self.data.oMf[self.ee_frame_id].translation.copy()
 
+    def ee_rotation(self, xi: np.ndarray) -> np.ndarray:
+        """Rotation of the end-effector (force-sensor) frame into the world frame for xi; its axes are
+        link 4's."""
+        pin.framesForwardKinematics(self.model, self.data, self.configuration_from_xi(xi))
+        return self.data.oMf[self.ee_frame_id].rotation.copy()
+
     def ee_position_body(self, q_rad: np.ndarray) -> np.ndarray:
         """p_e^a: end-effector point in the platform frame (m)."""
         return self.ee_position(np.concatenate([np.zeros(6), np.asarray(q_rad, float)]))

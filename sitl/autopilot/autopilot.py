@@ -12,11 +12,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import pydantic
 
-from companion.geometry import quat_to_rpy, quat_z_axis
+from companion.geometry import quat_from_rotation_vector, quat_to_rpy, quat_z_axis
 from companion.robot.description import N_ROTORS, RobotDescription
 from sitl.autopilot.attitude_control import AttitudeController, attitude_from_thrust
-from sitl.autopilot.estimator import Estimator, EstimatorState, FixMask
+from sitl.autopilot.estimator import AIDING_TIMEOUT_S, Estimator, EstimatorState, FixMask
 from sitl.autopilot.mixer import Mixer
 from sitl.autopilot.params import AutopilotParams
 from sitl.autopilot.position_control import PositionController, ThrustAttitude, TrajectorySetpoint
@@ -30,6 +31,8 @@ LAND_VERTICAL_SPEED_MPS = 0.15
 LAND_THRUST_OF_HOVER = 0.6
 LAND_DETECT_S = 0.5
 TAKEOFF_THRUST_OF_HOVER = 0.9
+# Return-to-launch counts as arrived over home within this horizontal distance, then lands (m).
+RTL_ARRIVED_M = 0.2
 # Takeoff ends when the vehicle is this close to the takeoff altitude (m).
 TAKEOFF_ACCEPT_M = 0.1
 # Loop rates inside a step called at the attitude rate (250 Hz or more). As in PX4, position control
@@ -89,6 +92,8 @@ class _Commander:
     mode: FlightMode = FlightMode.POSCTL
     landed: bool = True
     hold_position_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    home_position_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Where the vehicle was armed (PX4 sets home at arming), or where it started in flight."""
     hold_yaw_rad: float = 0.0
     takeoff_altitude_m: float = 1.0
     last_offboard_setpoint_s: float = -math.inf
@@ -119,6 +124,8 @@ class Autopilot:
         self._last_run_s: dict[str, float] = {}
         self._thrust_attitude = ThrustAttitude(np.zeros(3), 0.0, 0.0)
         self._vision_seen = False
+        self._last_vision_s = -math.inf
+        self._gnss_seen = False
         self._fix_mask = FixMask.from_ev_ctrl(self.params.EKF2_EV_CTRL)
 
     # --- inputs --------------------------------------------------------------------------------------
@@ -131,13 +138,31 @@ class Autopilot:
         if self.params.EKF2_EV_CTRL == 0:
             return
         t = capture_time_s - self.params.EKF2_EV_DELAY * 1e-3
+        self._last_vision_s = t
         if not self._vision_seen:
             self._vision_seen = True
             self.estimator.reset(t, position_m, quaternion_wxyz)
             self._event(t, "EKF: vision aiding started")
             return
-        self.estimator.fuse_position(t, np.asarray(position_m, float), self._fix_mask)
-        self.estimator.fuse_attitude(t, np.asarray(quaternion_wxyz, float), use_yaw=self._fix_mask.yaw)
+        self.estimator.fuse_pose(t, np.asarray(position_m, float), np.asarray(quaternion_wxyz, float), self._fix_mask)
+
+    def on_gnss(self, capture_time_s: float, position_m: np.ndarray, yaw_rad: float) -> None:
+        """Simulated GNSS position and magnetometer heading, as PX4 SITL fuses its simulated GPS and mag.
+        Used only while no vision arrives (EKF2_GPS_CTRL bits 0-1; a mocap lab's vision wins)."""
+        if not self.params.EKF2_GPS_CTRL & 3 or self._vision_active(capture_time_s):
+            return
+        est = self.estimator
+        if not self._gnss_seen:
+            self._gnss_seen = True
+            est.reset(capture_time_s, position_m, quat_from_rotation_vector(np.array([0.0, 0.0, yaw_rad])))
+            self._event(capture_time_s, "EKF: GNSS aiding started")
+            return
+        mask = FixMask(horizontal=bool(self.params.EKF2_GPS_CTRL & 1), vertical=bool(self.params.EKF2_GPS_CTRL & 2))
+        est.fuse_position(capture_time_s, np.asarray(position_m, float), mask)
+        est.fuse_yaw(capture_time_s, yaw_rad)
+
+    def _vision_active(self, t_s: float) -> bool:
+        return self._vision_seen and t_s - self._last_vision_s < AIDING_TIMEOUT_S
 
     def on_offboard_setpoint(self, t_s: float, setpoint: TrajectorySetpoint) -> None:
         self.offboard_setpoint = setpoint
@@ -154,6 +179,7 @@ class Autopilot:
         self.state.armed = True
         self.state.landed_since_s = t_s if self.state.landed else None
         self._hold_here()
+        self.state.home_position_m = self.estimator.position.copy()
         self.position_control.reset()
         self.rate_control.reset()
         self._event(t_s, "Armed")
@@ -194,6 +220,37 @@ class Autopilot:
             self.state.takeoff_altitude_m = altitude_m
         return result
 
+    def land(self, t_s: float) -> CommandResult:
+        """MAV_CMD_NAV_LAND: descend here at MPC_LAND_SPEED, then auto-disarm."""
+        if not self.state.armed:
+            return CommandResult.DENIED
+        return self.set_mode(t_s, FlightMode.AUTO_LAND)
+
+    def return_to_launch(self, t_s: float) -> CommandResult:
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH: fly back over home, then land."""
+        if not self.state.armed:
+            return CommandResult.DENIED
+        return self.set_mode(t_s, FlightMode.AUTO_RTL)
+
+    def set_param(self, name: str, value: float) -> bool:
+        """Change one parameter at run time (PARAM_SET): validated like the parameter file; the
+        controllers take the new gains and keep their integrator states. False if refused."""
+        try:
+            params = AutopilotParams.model_validate({**self.params.model_dump(), name: value})
+        except pydantic.ValidationError:
+            return False
+        if name not in AutopilotParams.model_fields:
+            return False
+        position_integral, rate_integral = self.position_control.integral, self.rate_control.integral
+        self.params = params
+        g = self.robot.environment.gravity_m_s2
+        self.position_control = PositionController(params, self.hover_thrust, g)
+        self.attitude_control = AttitudeController(params)
+        self.rate_control = RateController(params)
+        self.position_control.integral, self.rate_control.integral = position_integral, rate_integral
+        self._fix_mask = FixMask.from_ev_ctrl(params.EKF2_EV_CTRL)
+        return True
+
     def start_in_flight(
         self, t_s: float, position_m: np.ndarray, quaternion_wxyz: np.ndarray, mode: FlightMode = FlightMode.AUTO_LOITER
     ) -> None:
@@ -201,9 +258,11 @@ class Autopilot:
         vertical integrator holding the hover thrust."""
         self.estimator.reset(t_s, position_m, quaternion_wxyz)
         self._vision_seen = True
+        self._last_vision_s = t_s
         self.state.armed, self.state.landed = True, False
         self.state.last_offboard_setpoint_s = t_s
         self._hold_here()
+        self.state.home_position_m = self.estimator.position.copy()
         self._set_mode(t_s, mode)
 
     # --- the control step ----------------------------------------------------------------------------
@@ -261,6 +320,11 @@ class Autopilot:
                 velocity_mps=np.array([0.0, 0.0, -self.params.MPC_LAND_SPEED]),
                 yaw_rad=s.hold_yaw_rad,
             )
+        if s.mode == FlightMode.AUTO_RTL:
+            # Return at the present altitude (at least RTL_RETURN_ALT above home), then land (_commander).
+            altitude = max(s.hold_position_m[2], s.home_position_m[2] + self.params.RTL_RETURN_ALT)
+            home = np.array([s.home_position_m[0], s.home_position_m[1], altitude])
+            return TrajectorySetpoint(position_m=home, yaw_rad=s.hold_yaw_rad)
         return TrajectorySetpoint(position_m=s.hold_position_m.copy(), yaw_rad=s.hold_yaw_rad)
 
     def _commander(self, t_s: float) -> None:
@@ -270,6 +334,10 @@ class Autopilot:
             self._set_mode(t_s, FlightMode.AUTO_LOITER, hold_here=False)
         if s.mode == FlightMode.OFFBOARD and not self._offboard_alive(t_s):
             self._offboard_lost(t_s)
+        if s.mode == FlightMode.AUTO_RTL:
+            offset = self.estimator.position[:2] - s.home_position_m[:2]
+            if math.hypot(float(offset[0]), float(offset[1])) < RTL_ARRIVED_M:
+                self._set_mode(t_s, FlightMode.AUTO_LAND)
         self._detect_landing(t_s)
 
     def _offboard_alive(self, t_s: float) -> bool:

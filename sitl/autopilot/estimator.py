@@ -26,6 +26,8 @@ from companion.geometry import (
     quat_normalize,
     quat_to_matrix,
     quat_to_rotation_vector,
+    quat_to_rpy,
+    wrap_angle,
 )
 
 # History kept for delayed fixes: longer than any mocap or GNSS latency the world is configured with.
@@ -37,6 +39,9 @@ POSITION_POLE_RADPS = 5.0
 # Attitude and gyro-bias correction rates from vision attitude (1/s).
 ATTITUDE_GAIN_PER_S = 2.0
 GYRO_BIAS_GAIN_PER_S = 0.2
+# Heading correction rate from a magnetometer-like yaw fix, and the nominal interval of those fixes.
+YAW_GAIN_PER_S = 1.0
+GNSS_INTERVAL_S = 0.1
 # Tilt correction from the accelerometer's gravity direction when no attitude fix arrives (1/s).
 GRAVITY_TILT_GAIN_PER_S = 0.5
 # Position aiding counts as lost after this long without a fix (s).
@@ -168,39 +173,71 @@ class Estimator:
         if past is None:
             self.rejected_stale_fixes += 1
             return False
+        self._correct_position(capture_time_s, past[0], position_m, mask)
+        return True
+
+    def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
+        """Fuse a delayed attitude fix (platform-to-world quaternion); False if it was too old."""
+        past = self._state_at(capture_time_s)
+        if past is None:
+            self.rejected_stale_fixes += 1
+            return False
+        self._correct_attitude(capture_time_s, past[2], quaternion_wxyz, use_yaw)
+        return True
+
+    def fuse_yaw(self, capture_time_s: float, yaw_rad: float) -> bool:
+        """Fuse a heading fix (a magnetometer, or GNSS dual-antenna heading): a rotation about the world
+        z axis only, so roll and pitch stay the accelerometer's."""
+        past = self._state_at(capture_time_s)
+        if past is None:
+            self.rejected_stale_fixes += 1
+            return False
+        error = wrap_angle(yaw_rad - float(quat_to_rpy(past[2])[2]))
+        correction = quat_from_rotation_vector(np.array([0.0, 0.0, YAW_GAIN_PER_S * GNSS_INTERVAL_S * error]))
+        self.quat = quat_normalize(quat_multiply(correction, self.quat))
+        return True
+
+    def fuse_pose(
+        self, capture_time_s: float, position_m: np.ndarray, quaternion_wxyz: np.ndarray, mask: FixMask = FixMask()
+    ) -> bool:
+        """Fuse a delayed pose fix (vision): position and attitude against the same buffered state."""
+        past = self._state_at(capture_time_s)
+        if past is None:
+            self.rejected_stale_fixes += 1
+            return False
+        self._correct_position(capture_time_s, past[0], position_m, mask)
+        self._correct_attitude(capture_time_s, past[2], quaternion_wxyz, mask.yaw)
+        return True
+
+    def _correct_position(
+        self, capture_time_s: float, past_position: np.ndarray, position_m: np.ndarray, mask: FixMask
+    ) -> None:
         interval = min(max(capture_time_s - self._last_position_fix_s, 1e-3), 0.1)
         self._last_position_fix_s = max(self._last_position_fix_s, capture_time_s)
-        error = position_m - past[0]
+        error = position_m - past_position
         if not mask.horizontal:
             error[0:2] = 0.0
         if not mask.vertical:
             error[2] = 0.0
         w = POSITION_POLE_RADPS
-        dp, dv = 3.0 * w * interval * error, 3.0 * w * w * interval * error
-        self.accel_bias_world -= w**3 * interval * error
+        dp, dv = (3.0 * w * interval) * error, (3.0 * w * w * interval) * error
+        self.accel_bias_world -= (w**3 * interval) * error
         self.position = self.position + dp
         self.velocity = self.velocity + dv
         self._history = [(t, p + dp, v + dv, q) for t, p, v, q in self._history]
-        return True
 
-    def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
-        """Fuse a delayed attitude fix (platform-to-world quaternion)."""
-        past = self._state_at(capture_time_s)
-        if past is None:
-            self.rejected_stale_fixes += 1
-            return False
+    def _correct_attitude(
+        self, capture_time_s: float, past_quat: np.ndarray, quaternion_wxyz: np.ndarray, use_yaw: bool
+    ) -> None:
         interval = min(max(capture_time_s - self._last_attitude_fix_s, 1e-3), 0.1)
         self._last_attitude_fix_s = max(self._last_attitude_fix_s, capture_time_s)
-        error_body = quat_to_rotation_vector(quat_multiply(quat_conjugate(past[2]), quaternion_wxyz))
+        error_body = quat_to_rotation_vector(quat_multiply(quat_conjugate(past_quat), quaternion_wxyz))
         if not use_yaw:
-            R = quat_to_matrix(past[2])
-            up_body = R.T @ np.array([0.0, 0.0, 1.0])
+            up_body = quat_to_matrix(past_quat).T @ np.array([0.0, 0.0, 1.0])
             error_body = error_body - up_body * float(error_body @ up_body)
-        self.quat = quat_normalize(
-            quat_multiply(self.quat, quat_from_rotation_vector(ATTITUDE_GAIN_PER_S * interval * error_body))
-        )
-        self.gyro_bias -= GYRO_BIAS_GAIN_PER_S * interval * error_body
-        return True
+        correction = quat_from_rotation_vector((ATTITUDE_GAIN_PER_S * interval) * error_body)
+        self.quat = quat_normalize(quat_multiply(self.quat, correction))
+        self.gyro_bias -= (GYRO_BIAS_GAIN_PER_S * interval) * error_body
 
     # --- outputs ----------------------------------------------------------------------------------------
 

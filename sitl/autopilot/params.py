@@ -38,6 +38,7 @@ class AutopilotParams(StrictModel):
     MPC_TKO_SPEED: Positive = 1.0  # PX4 1.5 m/s
     MPC_LAND_SPEED: Positive = 0.5  # PX4 0.7 m/s
     MIS_TAKEOFF_ALT: Positive = 1.0  # m; PX4 2.5
+    RTL_RETURN_ALT: NonNegative = 1.0  # m above home; PX4 60 (outdoors)
     # --- multicopter attitude and rate control ----------------------------------------------------
     MC_ROLL_P: Positive = 6.5
     MC_PITCH_P: Positive = 6.5

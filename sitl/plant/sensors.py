@@ -22,6 +22,7 @@ from sitl.plant.plant import Plant
 from sitl.plant.world import (
     EncoderConfig,
     ForceSensorConfig,
+    GnssConfig,
     ImuConfig,
     MocapConfig,
     SensorChannelConfig,
@@ -86,6 +87,10 @@ class DelayLine(Generic[SampleT]):
 
 
 class _Sensor(Generic[SampleT]):
+    # Gaussian draws are made this many samples at a time: one generator call per sample would cost
+    # more than the sample itself. The sequence is the same for a seed whatever the block size.
+    NOISE_BLOCK = 512
+
     def __init__(self, plant: Plant, config: SensorChannelConfig, rng: np.random.Generator) -> None:
         self.plant = plant
         self.config = config
@@ -93,6 +98,19 @@ class _Sensor(Generic[SampleT]):
         self.line: DelayLine[SampleT] = DelayLine()
         self.captured = 0
         self.dropped = 0
+        self._noise_scale = np.zeros(0)
+        self._noise_block = np.zeros((0, 0))
+        self._noise_next = 0
+        self._dropout_rng = np.random.default_rng(rng.integers(2**63))
+
+    def _noise(self) -> np.ndarray:
+        """Next row of unit-Gaussian draws scaled by `_noise_scale`."""
+        if self._noise_next >= len(self._noise_block):
+            self._noise_block = self.rng.standard_normal((self.NOISE_BLOCK, len(self._noise_scale))) * self._noise_scale
+            self._noise_next = 0
+        row = self._noise_block[self._noise_next]
+        self._noise_next += 1
+        return row
 
     @property
     def period_s(self) -> float:
@@ -101,7 +119,7 @@ class _Sensor(Generic[SampleT]):
     def capture(self, t_s: float) -> None:
         self.captured += 1
         sample = self._measure(t_s)
-        if self.config.dropout_probability > 0.0 and self.rng.random() < self.config.dropout_probability:
+        if self.config.dropout_probability > 0.0 and self._dropout_rng.random() < self.config.dropout_probability:
             self.dropped += 1
             return
         self.line.push(t_s + self.config.latency_s, sample)
@@ -123,10 +141,28 @@ class MocapSensor(_Sensor[MocapFrame]):
 
     def _measure(self, t_s: float) -> MocapFrame:
         d = self.plant.data
-        noise = self.rng.standard_normal(6) * self._noise_scale
+        noise = self._noise()
         quat = np.zeros(4)
         mujoco.mju_mulQuat(quat, d.qpos[3:7], quat_from_rotation_vector(noise[3:6]))
         return MocapFrame(t_s, d.qpos[0:3] + noise[0:3], quat)
+
+
+@dataclass(frozen=True)
+class GnssFix:
+    capture_time_s: float
+    position_m: np.ndarray
+    """Position in the world frame (the local frame PX4 would compute from latitude and longitude)."""
+
+
+class GnssSensor(_Sensor[GnssFix]):
+    config: GnssConfig
+
+    def __init__(self, plant: Plant, config: GnssConfig, rng: np.random.Generator) -> None:
+        super().__init__(plant, config, rng)
+        self._noise_scale = np.full(3, config.position_noise_m)
+
+    def _measure(self, t_s: float) -> GnssFix:
+        return GnssFix(t_s, self.plant.data.qpos[0:3] + self._noise())
 
 
 class ImuSensor(_Sensor[ImuSample]):
@@ -151,7 +187,7 @@ class ImuSensor(_Sensor[ImuSample]):
         )
 
     def _measure(self, t_s: float) -> ImuSample:
-        noise = self.rng.standard_normal(12) * self._noise_scale
+        noise = self._noise()
         self.gyro_bias += noise[0:3]
         self.accel_bias += noise[3:6]
         data = self.plant.data.sensordata
@@ -175,7 +211,7 @@ class JointSensor(_Sensor[JointSample]):
 
     def _measure(self, t_s: float) -> JointSample:
         d = self.plant.data
-        noise = (self.rng.standard_normal(8) * self._noise_scale).tolist()
+        noise = self._noise().tolist()
         p_step, v_step, i_step = self.position_step_rad, self.velocity_step_radps, self.current_step_a
         position = [round(q / p_step) * p_step for q in d.qpos[7:11].tolist()]
         velocity = [round((v + n) / v_step) * v_step for v, n in zip(d.qvel[6:10].tolist(), noise[0:4], strict=True)]
@@ -197,7 +233,7 @@ class ForceTorqueSensor(_Sensor[WrenchSample]):
 
     def _measure(self, t_s: float) -> WrenchSample:
         data = self.plant.data.sensordata
-        noise = self.rng.standard_normal(6) * self._noise_scale
+        noise = self._noise()
         # MuJoCo reports the force the tool exerts on link 4; the sensor reports the load on the tool.
         force = noise[0:3] - data[self._force : self._force + 3]
         torque = noise[3:6] - data[self._torque : self._torque + 3]
@@ -208,8 +244,9 @@ class PlantSensors:
     """The robot's sensors, each seeded from the run's seed."""
 
     def __init__(self, plant: Plant, config: SensorsConfig, seed: int) -> None:
-        streams = np.random.SeedSequence(seed).spawn(4)
+        streams = np.random.SeedSequence(seed).spawn(5)
         self.mocap = MocapSensor(plant, config.mocap, np.random.default_rng(streams[0]))
         self.imu = ImuSensor(plant, config.imu, np.random.default_rng(streams[1]))
         self.joints = JointSensor(plant, config.joints, np.random.default_rng(streams[2]))
         self.force = ForceTorqueSensor(plant, config.force, np.random.default_rng(streams[3]))
+        self.gnss = GnssSensor(plant, config.gnss, np.random.default_rng(streams[4]))

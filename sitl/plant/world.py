@@ -102,8 +102,17 @@ class ForceSensorConfig(SensorChannelConfig):
     torque_noise_nm: NonNegative = 0.0002
 
 
+class GnssConfig(SensorChannelConfig):
+    """The simulated GNSS a PX4 SITL vehicle flies on when no vision arrives (PX4 SITL's own GPS)."""
+
+    rate_hz: Positive = 10.0
+    latency_s: NonNegative = 0.1
+    position_noise_m: NonNegative = 0.05
+
+
 class SensorsConfig(StrictModel):
     mocap: MocapConfig = MocapConfig()
+    gnss: GnssConfig = GnssConfig()
     imu: ImuConfig = ImuConfig()
     joints: EncoderConfig = EncoderConfig()
     force: ForceSensorConfig = ForceSensorConfig()

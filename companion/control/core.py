@@ -1,0 +1,333 @@
+"""The hierarchical control core (the paper's Algorithm 1): one object graph, run unchanged by the
+lockstep simulation and by the asyncio runtime on the robot.
+
+Each at its own rate, and each a plain method taking the time as an argument:
+- `on_wrench` (force-sensor rate): the wrench in the world frame, contact detection with hysteresis,
+  the admittance yield dx along the surface normal (E43-E45);
+- `plan` (planner rate, T_s): the planner's step from the measured state (NMPC, or a baseline), turned
+  into references for the period;
+- `references` (setpoint-stream and arm rates): the platform setpoint for the flight controller and the
+  joint references q_r,d = q_r + Delta q_r, with Delta q_r = pinv(n^T J_arm) dx (E44);
+- `arm_command` (arm rate): the arm controller's servo currents (E39-E42).
+
+The planner plans from the measured state (the paper's feedback correction) with the admittance's own
+joint offset taken out (see `ControlCoreConfig.plan_nominal`); the joint references it feeds continue
+from where they were, and the admittance's offsets ride on top of them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+import pydantic
+
+from companion.control.admittance import AdmittanceConfig, AdmittanceController, ContactDetector, joint_offsets
+from companion.control.arm_controller import ArmController, ArmControllerConfig
+from companion.control.clik import ClikConfig, ClikPlanner
+from companion.control.holder import FixedReferenceHolder
+from companion.control.planning import (
+    IndependentState,
+    PlannerStep,
+    PlanStatus,
+    RatePlanner,
+    RateReferences,
+    References,
+    SurfacePlane,
+    TargetTrajectory,
+)
+from companion.control.two_stage import TwoStageConfig, TwoStagePlanner
+from companion.control.types import JointReference, JointState, PlatformSetpoint, ServoCommand
+from companion.model.rigid_body import PlatformMotion, RobotModel
+from companion.yamlconfig import StrictModel
+
+Positive = Annotated[float, pydantic.Field(gt=0.0)]
+
+PlannerName = Literal["holder", "nmpc", "clik", "two-stage"]
+# The contact geometry (the normal in the sensor frame, the arm Jacobian for E44) is refreshed at most
+# this often: the NMPC's sample time; the arm turns the sensor by a degree or two in that time.
+CONTACT_GEOMETRY_PERIOD_S = 0.1
+
+
+class ContactConfig(StrictModel):
+    on_n: Positive = 0.2
+    """Contact declared above this normal force (N)..."""
+    off_n: Positive = 0.05
+    """...released below this one (N), each held for its time below."""
+    on_s: float = 0.004
+    off_s: float = 0.05
+
+
+class ControlCoreConfig(StrictModel):
+    planner: PlannerName = "nmpc"
+    admittance_enabled: bool = True
+    admittance: AdmittanceConfig = AdmittanceConfig()
+    contact: ContactConfig = ContactConfig()
+    clik: ClikConfig = ClikConfig()
+    two_stage: TwoStageConfig = TwoStageConfig()
+    arm: ArmControllerConfig = ArmControllerConfig()
+    target_preview: bool = True
+    """Planners see the mission's targets over their horizon (True) or only the present one."""
+    plan_nominal: bool = True
+    """True: the admittance's yield is taken out of the measured joints before planning, so the planner
+    and the contact layer never fight: the planner is satisfied once the nominal tool reaches the target
+    and the contact force fades towards k_d x the yield. False plans from the joints as measured, yield
+    included: measured on S2 (seed 0), the planner then keeps pressing against the yield and drives the
+    joint references beyond the self-collision and duct-wall bounds it cannot see (110 and 27 samples)."""
+    plan_from: Literal["measured", "reference"] = "measured"
+    """What a rate planner plans from each period (see ControlCore._planning_start)."""
+    platform_feedforward: bool = False
+    setpoint_lookahead_s: Positive = 0.5
+    target_integral_per_s: float = 0.5
+    """Integral action on the end-effector target (1/s; 0 is the paper's NMPC alone): removes the steady
+    offset the soft costs leave."""
+    target_integral_band_m: Positive = 0.02
+    """...integrating only while the tool is this close to its target..."""
+    target_integral_limit_m: Positive = 0.02
+    """...and never moving the target by more than this per axis (m)."""
+    """Without feed-forward, the platform's position setpoint is the planned state this far ahead."""
+    """Stream the plan's velocity and acceleration to the flight controller with a position ramp (True),
+    or only x_r(k+1) as a position setpoint, as the paper's low level gets it (False)."""
+    reanchor_distance_m: Positive = 0.10
+    reanchor_angle_rad: Positive = 0.17
+    feedback_correction_per_s: float = 1.0
+    """With `plan_from: reference`: how fast the plan's start is pulled towards the measured state (1/s);
+    0 plans purely from the reference (until a re-anchor), large values plan from the measured state."""
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """What one planner update decided, for logs and metrics."""
+
+    t_s: float
+    ee_target_m: np.ndarray
+    step: PlannerStep | None
+    in_contact: bool
+    yield_m: float
+
+
+class HolderReferences:
+    """The fixed-reference holder seen as a reference source."""
+
+    def __init__(self, holder: FixedReferenceHolder) -> None:
+        self.holder = holder
+
+    def at(self, t_s: float) -> tuple[PlatformSetpoint, JointReference]:
+        plan = self.holder.plan(t_s)
+        return plan.platform, plan.joints
+
+
+class ControlCore:
+    def __init__(
+        self,
+        model: RobotModel,
+        config: ControlCoreConfig,
+        targets: TargetTrajectory | None = None,
+        surface: SurfacePlane | None = None,
+        rate_planner: RatePlanner | None = None,
+        holder: FixedReferenceHolder | None = None,
+    ) -> None:
+        self.model = model
+        self.config = config
+        self.targets = targets
+        self.surface = surface
+        self.normal = surface.normal if surface is not None else np.array([-1.0, 0.0, 0.0])
+        self.arm = ArmController(model, config.arm)
+        self.admittance = AdmittanceController(config.admittance)
+        c = config.contact
+        self.contact = ContactDetector(c.on_n, c.off_n, c.on_s, c.off_s)
+        self.holder = holder
+        self.rate_planner = rate_planner
+        self.two_stage: TwoStagePlanner | None = None
+        if config.planner == "holder":
+            if holder is None:
+                raise ValueError("the holder planner needs a fixed-reference program")
+        elif config.planner == "two-stage":
+            self.two_stage = TwoStagePlanner(model, config.two_stage)
+        elif rate_planner is None:
+            self.rate_planner = ClikPlanner(model, config.clik) if config.planner == "clik" else None
+            if self.rate_planner is None:
+                raise ValueError("the nmpc planner must be passed in (it is built by companion.control.nmpc)")
+        if config.planner != "holder" and targets is None:
+            raise ValueError(f"the {config.planner} planner needs end-effector targets")
+        self.period_s = self._period()
+        self._references: References | None = HolderReferences(holder) if holder is not None else None
+        self._u_previous = np.zeros(8)
+        self._offset_row = np.zeros(4)
+        self._last_wrench_s: float | None = None
+        self.normal_force_n = 0.0
+        self._sensor_normal = self.normal.copy()
+        """The surface normal in the force-sensor frame, updated at each plan."""
+        self._geometry_s = -math.inf
+        self.last_record: PlanRecord | None = None
+        self.reanchors = 0
+        self.target_bias_m = np.zeros(3)
+
+    def _period(self) -> float:
+        if self.rate_planner is not None:
+            return self.rate_planner.period_s
+        if self.two_stage is not None:
+            return self.two_stage.period_s
+        return 0.02
+
+    # --- contact layer --------------------------------------------------------------------------------
+
+    def on_wrench(self, t_s: float, force_sensor_n: np.ndarray) -> float:
+        """One force-sensor sample (force on the tool, sensor frame): returns the yield dx (m).
+
+        The sensor's orientation is the one at the last plan: it turns by a degree or two in a planner
+        period, and this runs at the sensor's 500 Hz.
+        """
+        self.normal_force_n = float(force_sensor_n @ self._sensor_normal)
+        in_contact = self.contact.update(t_s, self.normal_force_n)
+        dt = 0.0 if self._last_wrench_s is None else min(t_s - self._last_wrench_s, 0.05)
+        self._last_wrench_s = t_s
+        if not self.config.admittance_enabled:
+            return 0.0
+        if not in_contact and self.admittance.at_rest:
+            return 0.0  # free flight: nothing to filter or integrate (the usual case, at 500 Hz)
+        # Out of contact the admittance sees no force, so its yield relaxes back (Algorithm 1: dq = 0).
+        return self.admittance.step(dt, self.normal_force_n if in_contact else 0.0)
+
+    def joint_offset_rad(self) -> np.ndarray:
+        """Delta q_r (E44) for the present yield."""
+        if not self.config.admittance_enabled:
+            return np.zeros(4)
+        return self._offset_row * self.admittance.yield_m
+
+    # --- planning layer -------------------------------------------------------------------------------
+
+    def ee_target(self, t_s: float) -> np.ndarray:
+        if self.targets is not None:
+            return self.targets.at(t_s)
+        assert self.holder is not None  # the constructor guarantees one of the two
+        return self.holder.plan(t_s).ee_target_m
+
+    def plan(self, t_s: float, platform: PlatformMotion, joints: JointState) -> PlanRecord:
+        """One planner period: plan from the measured state (see `ControlCoreConfig.plan_nominal`)."""
+        offset = self.joint_offset_rad() if self.config.plan_nominal else np.zeros(4)
+        state = IndependentState.from_measurements(platform, joints.q_rad - offset)
+        if self.config.admittance_enabled and t_s - self._geometry_s >= CONTACT_GEOMETRY_PERIOD_S - 1e-9:
+            self._geometry_s = t_s
+            measured = IndependentState.from_measurements(platform, joints.q_rad).xi
+            # The normal in the force-sensor frame: the sensor turns slowly against the planner period.
+            self._sensor_normal = self.model.ee_rotation(measured).T @ self.normal
+            # Joint offsets per metre of yield, at the planned posture (E44).
+            J_arm = self.model.ee_jacobian(state.xi)[:, 6:]
+            self._offset_row = joint_offsets(J_arm, self.normal, 1.0, self.config.admittance.paper_row_jacobian)
+        step: PlannerStep | None = None
+        if self.rate_planner is not None:
+            assert self.targets is not None
+            start = self._planning_start(t_s, state)
+            self._integrate_target_bias(t_s, state)
+            targets = self.targets.shifted(self.target_bias_m) if self.target_bias_m.any() else self.targets
+            step = self.rate_planner.step(t_s, start, targets, self._u_previous)
+            self._references = RateReferences(
+                t_s,
+                start.x[0:4].copy(),
+                self._joints_reference_now(t_s, start),
+                step.u.copy(),
+                self.period_s,
+                self._u_previous.copy(),
+                self.config.platform_feedforward,
+                self._platform_goal(start, step),
+            )
+            self._u_previous = step.u.copy()
+        elif self.two_stage is not None:
+            assert self.targets is not None
+            self._references = self.two_stage.plan(t_s, state, platform.velocity_mps, self.targets)
+        record = PlanRecord(t_s, self.ee_target(t_s), step, self.contact.in_contact, self.admittance.yield_m)
+        self.last_record = record
+        return record
+
+    def _joints_reference_now(self, t_s: float, start: IndependentState) -> np.ndarray:
+        """Where the nominal joint reference is at the start of the new period, so the stiff arm loop
+        never sees a step; the plan's start before the first plan, or after the reference and the
+        measurement have parted by more than the re-anchor bound (a blocked or disturbed arm)."""
+        if isinstance(self._references, RateReferences):
+            q_ref = self._references.at(t_s)[1].q_rad
+            if float(np.max(np.abs(q_ref - start.x[4:8]))) <= self.config.reanchor_angle_rad:
+                return q_ref
+        return start.x[4:8].copy()
+
+    def _integrate_target_bias(self, t_s: float, state: IndependentState) -> None:
+        """Integral action on the end-effector target: the planner's soft costs (CoM shift, wall effect)
+        leave the tool a few millimetres short; near the target, and out of contact, the target the
+        planner sees is moved by the integrated error, bounded."""
+        c = self.config
+        if c.target_integral_per_s <= 0.0 or self.contact.in_contact:
+            return
+        assert self.targets is not None
+        error = self.targets.at(t_s) - self.model.ee_position(state.xi)
+        if float(np.linalg.norm(error)) > c.target_integral_band_m:
+            return
+        limit = c.target_integral_limit_m
+        self.target_bias_m = np.clip(
+            self.target_bias_m + c.target_integral_per_s * self.period_s * error, -limit, limit
+        )
+
+    def _platform_goal(self, start: IndependentState, step: PlannerStep) -> np.ndarray:
+        """The platform's position setpoint without feed-forward: the planned state `setpoint_lookahead_s`
+        ahead (the flight controller's position loop, v = K_p e, then flies the planned velocity when
+        the lookahead is 1 / K_p), or x_r(k+1) with no lookahead."""
+        lookahead = self.config.setpoint_lookahead_s
+        if step.predicted_x is not None and len(step.predicted_x) > 1:
+            index = min(len(step.predicted_x) - 1, max(1, round(lookahead / self.period_s)))
+            return step.predicted_x[index, 0:4].copy()
+        return start.x[0:4] + max(lookahead, self.period_s) * step.u[0:4]
+
+    def _planning_start(self, t_s: float, measured: IndependentState) -> IndependentState:
+        """The state a rate planner plans from.
+
+        `measured` (the paper): the measured state, every period. `reference`: where the references are
+        now, as long as the robot follows them within `reanchor_*`; the planner then never re-plans the
+        low-level loops' own lag (the platform's velocity loop answers in about half a second, five
+        planner periods) as if it were a tracking error, and a disturbance larger than the bounds still
+        re-anchors the plan on the measured state. Roll and pitch are always the measured ones.
+        """
+        if self.config.plan_from == "measured" or not isinstance(self._references, RateReferences):
+            return measured
+        platform, joints = self._references.at(t_s)
+        reference = np.concatenate([platform.position_m, [platform.yaw_rad], joints.q_rad])
+        position_gap = float(np.linalg.norm(reference[0:3] - measured.x[0:3]))
+        angle_gap = float(np.max(np.abs(reference[3:8] - measured.x[3:8])))
+        if position_gap > self.config.reanchor_distance_m or angle_gap > self.config.reanchor_angle_rad:
+            self.reanchors += 1
+            return measured
+        # Soft feedback correction: the plan's start drifts towards the measured state at this rate.
+        beta = min(1.0, self.config.feedback_correction_per_s * self.period_s)
+        return IndependentState(reference + beta * (measured.x - reference), measured.roll_pitch_rad)
+
+    def references(self, t_s: float) -> tuple[PlatformSetpoint, JointReference]:
+        """Platform setpoint and joint references q_r,d = q_r + Delta q_r at `t_s`."""
+        if self._references is None:
+            raise RuntimeError("references asked for before the first plan")
+        platform, joints = self._references.at(t_s)
+        offset = self.joint_offset_rad()
+        if offset.any():
+            joints = JointReference(joints.q_rad + offset, joints.qdot_radps, joints.qddot_radps2)
+        return platform, joints
+
+    # --- arm layer ------------------------------------------------------------------------------------
+
+    def arm_command(
+        self, t_s: float, joints: JointState, platform: PlatformMotion
+    ) -> tuple[JointReference, ServoCommand]:
+        reference = self.references(t_s)[1]
+        return reference, self.arm.step(reference, joints, platform)
+
+    # --- statistics -----------------------------------------------------------------------------------
+
+    @property
+    def planner_name(self) -> str:
+        return self.config.planner
+
+
+def solver_failed(step: PlannerStep | None) -> bool:
+    return step is not None and step.status not in (PlanStatus.SOLVED, PlanStatus.INACCURATE)
+
+
+def finite_or_nan(value: float) -> float:
+    return value if math.isfinite(value) else math.nan
