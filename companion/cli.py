@@ -3,6 +3,7 @@
 Sub-commands:
   sim [SCENARIO ...]   simulate scenarios in lockstep (default: the hover and platform-step demo) and
                        write metrics.json, the recording and figures per run
+  check FILE           validate a mission (schema, reachability) and dry-run it in lockstep
   compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
@@ -57,6 +58,11 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sim.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
 
+    check = commands.add_parser("check", help="validate a mission and dry-run it in the lockstep simulation")
+    check.add_argument("mission", type=Path, metavar="FILE", help="a mission file (mission_scripts/*.yaml)")
+    check.add_argument("--no-dry-run", action="store_true", help="validate only (schema and reachability)")
+    check.add_argument("--seed", type=int, default=0)
+
     compare = commands.add_parser("compare", help="NMPC against CLIK on the same scenarios and seeds (Table 6)")
     compare.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="e.g. S3 S4")
     compare.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds to run (default 0)")
@@ -88,6 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sim(args)
         if args.command == "bench" and args.bench == "sim":
             return _bench_sim(args)
+        if args.command == "check":
+            return _check(args)
         if args.command == "compare":
             return _compare(args)
         if args.command == "tune" and args.tune == "clik":
@@ -164,6 +172,19 @@ def _summary(outputs: list[RunOutput]) -> str:
             f"{_fmt(m['compute']['real_time_factor'], '', 1):>7}  {o.folder}"
         )
     return "\n".join(lines)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from sitl.mission_check import check_mission, dry_run, summary
+
+    mission = check_mission(args.mission)
+    if args.no_dry_run:
+        print(f"mission {mission.name}: {len(mission.steps)} steps, valid, every target reachable")
+        return EXIT_OK
+    with _progress_bar(0.0, f"dry run {mission.name}"):
+        run = dry_run(mission, args.mission, args.seed)
+    print(summary(mission, run))
+    return EXIT_OK if run.outcome == "done" else EXIT_FAILED
 
 
 def _compare(args: argparse.Namespace) -> int:

@@ -55,7 +55,7 @@ def _line_index(node: yaml.Node, path: FieldPath, index: dict[FieldPath, int]) -
             _line_index(item, (*path, i), index)
 
 
-def _line_of(path: FieldPath, index: Mapping[FieldPath, int]) -> int | None:
+def line_of(path: FieldPath, index: Mapping[FieldPath, int]) -> int | None:
     """Line of the deepest existing prefix of `path` (a missing field is reported at its parent)."""
     for n in range(len(path), -1, -1):
         line = index.get(path[:n])
@@ -97,24 +97,41 @@ def _describe(error: Mapping[str, Any]) -> str:
     return message
 
 
+def _plain_location(loc: tuple[str | int, ...]) -> FieldPath:
+    """The YAML path of a pydantic error location: validator wrappers dropped, and a tagged union's
+    tag (which repeats the one-key mapping's key, `steps.3.goto_ee.goto_ee.x`) folded into its key."""
+    parts = [p for p in loc if not (isinstance(p, str) and p.startswith("function-"))]
+    folded: list[str | int] = []
+    for p in parts:
+        if folded and p == folded[-1] and isinstance(p, str):
+            continue
+        folded.append(p)
+    return tuple(folded)
+
+
 def validation_problems(path: Path | str, exc: pydantic.ValidationError, index: Mapping[FieldPath, int]) -> list[str]:
     """Turn a pydantic error into `file:line: field: message` lines."""
     problems = []
     for error in exc.errors():
-        loc: FieldPath = tuple(p for p in error["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-        line = _line_of(loc, index)
+        loc = _plain_location(error["loc"])
+        line = line_of(loc, index)
         where = f"{path}:{line}" if line is not None else str(path)
         field = ".".join(str(p) for p in loc) or "(top level)"
         problems.append(f"{where}: {field}: {_describe(error)}")
     return problems
 
 
-def load_model(model: type[ModelT], path: Path | str, text: str | None = None) -> ModelT:
-    """Read `path` (or `text`, reported as `path`) and validate it into `model`."""
-    data, index = read_yaml(path, text)
+def validate_model(model: type[ModelT], path: Path | str, data: Any, index: Mapping[FieldPath, int]) -> ModelT:
+    """Validate parsed data into `model`, turning mistakes into one located ConfigError."""
     if not isinstance(data, dict):
         raise ConfigError(path, [f"{path}:1: expected a mapping of fields at the top level"])
     try:
         return model.model_validate(data)
     except pydantic.ValidationError as exc:
         raise ConfigError(path, validation_problems(path, exc, index)) from None
+
+
+def load_model(model: type[ModelT], path: Path | str, text: str | None = None) -> ModelT:
+    """Read `path` (or `text`, reported as `path`) and validate it into `model`."""
+    data, index = read_yaml(path, text)
+    return validate_model(model, path, data, index)

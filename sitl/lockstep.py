@@ -26,14 +26,19 @@ from companion.control.holder import FixedReferenceHolder, HolderWaypoint
 from companion.control.planning import RatePlanner, SurfacePlane, TargetTrajectory
 from companion.control.types import JointState, ServoCommand
 from companion.geometry import quat_to_matrix
+from companion.mission.schema import load_mission
 from companion.model.rigid_body import PlatformMotion, RobotModel
 from companion.robot.description import RobotDescription, load_robot_description
 from sitl.autopilot.autopilot import Telemetry
 from sitl.autopilot.position_control import TrajectorySetpoint
+from sitl.mission_driver import MissionDriver
 from sitl.scenario import Scenario
 from sitl.vehicle import SimulatedVehicle, start_state
 
 TELEMETRY_HZ = 100.0
+MISSION_HZ = 10.0
+# A mission's run goes on this long after its last step (or its abort) so the end is recorded (s).
+MISSION_TAIL_S = 2.0
 RECORD_HZ = 100.0
 
 
@@ -44,10 +49,13 @@ class RunResult:
     recording: Recording
     wall_time_s: float
     events: list[tuple[float, str]]
+    simulated_s: float
+    mission_outcome: str | None = None
+    """For a mission: done, aborted or running (ran out of time)."""
 
     @property
     def real_time_factor(self) -> float:
-        return self.scenario.duration_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
+        return self.simulated_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
 
 def holder_program(scenario: Scenario, robot: RobotDescription) -> list[HolderWaypoint]:
@@ -116,6 +124,9 @@ class LockstepSimulation:
         self.platform = platform_motion(self.telemetry)
         self.joints = JointState(self.plant.data.qpos[7:11].copy(), np.zeros(4))
         self._last_servo: ServoCommand | None = None
+        self.mission: MissionDriver | None = None
+        if scenario.companion.mission_file is not None:
+            self.mission = MissionDriver(load_mission(scenario.companion.mission_file)[0], self)
         self.recorder = Recorder()
         self._declare_channels()
         self.scheduler = self.vehicle.scheduler
@@ -150,6 +161,8 @@ class LockstepSimulation:
         rates = self.scenario.companion.rates
         planner_hz = rates.planner_hz if self.core.planner_name == "holder" else 1.0 / self.core.period_s
         every = self.scheduler.every
+        if self.mission is not None:
+            every("mission", MISSION_HZ, self.mission.step, order=25)
         every("joints", rates.arm_hz, self._joints, order=20)
         every("force", self.scenario.world.sensors.force.rate_hz, self._force, order=20)
         every("planner", planner_hz, self._plan, order=30)
@@ -179,6 +192,9 @@ class LockstepSimulation:
         self._record_plan(record)
 
     def _stream_setpoint(self, t: float) -> None:
+        streaming = self.mission.streaming if self.mission is not None else True
+        if not streaming or not self.core.has_references:
+            return
         sp = self.core.references(t)[0]
         setpoint = TrajectorySetpoint(
             position_m=np.asarray(sp.position_m, float).copy(),
@@ -227,6 +243,8 @@ class LockstepSimulation:
         r.declare("contact", ["normal_force_n", "true_penetration_m"])
 
     def _record_plan(self, record: PlanRecord) -> None:
+        if not self.core.has_references:
+            return  # a mission on the ground: nothing planned yet
         platform, joints = self.core.references(record.t_s)
         self.recorder.add("plan", record.t_s, np.concatenate((
             record.ee_target_m, platform.position_m, (platform.yaw_rad,), platform.velocity_mps,
@@ -268,6 +286,11 @@ class LockstepSimulation:
             self.vehicle.advance_to(t)
             if progress is not None:
                 progress(t)
+            if self.mission is not None and self.mission.finished_for_s(t) > MISSION_TAIL_S:
+                break
+        self.simulated_s = t
         wall = time.perf_counter() - started
         meta = {"scenario": self.scenario.name, "seed": str(self.seed), "planner": self.core.planner_name}
-        return RunResult(self.scenario, self.seed, self.recorder.recording(meta), wall, list(self.autopilot.events))
+        events = sorted(self.autopilot.events + (self.mission.runner.events if self.mission is not None else []))
+        outcome = self.mission.outcome.value if self.mission is not None else None
+        return RunResult(self.scenario, self.seed, self.recorder.recording(meta), wall, events, t, outcome)

@@ -81,9 +81,12 @@ class CompanionConfig(ControlCoreConfig):
     """The mission knows the wall's pose (the NMPC keeps its ducts away from it, the admittance acts
     along its normal); otherwise the NMPC uses the target plane, as the paper does."""
 
+    mission_file: str | None = None
+    """A mission (mission_scripts/*.yaml) drives the targets instead of `targets`."""
+
     @pydantic.model_validator(mode="after")
     def _targets_for_planners(self) -> CompanionConfig:
-        if self.planner != "holder" and not self.targets:
+        if self.planner != "holder" and not self.targets and self.mission_file is None:
             raise ValueError(f"planner {self.planner!r} needs at least one entry in companion.targets")
         times = [t.t_s for t in self.targets]
         if times != sorted(times):

@@ -150,8 +150,6 @@ class ControlCore:
             self.rate_planner = ClikPlanner(model, config.clik) if config.planner == "clik" else None
             if self.rate_planner is None:
                 raise ValueError("the nmpc planner must be passed in (it is built by companion.control.nmpc)")
-        if config.planner != "holder" and targets is None:
-            raise ValueError(f"the {config.planner} planner needs end-effector targets")
         self.period_s = self._period()
         self._references: References | None = HolderReferences(holder) if holder is not None else None
         self._u_previous = np.zeros(8)
@@ -164,6 +162,7 @@ class ControlCore:
         self.last_record: PlanRecord | None = None
         self.reanchors = 0
         self.target_bias_m = np.zeros(3)
+        self._parked_rad: np.ndarray | None = None
 
     def _period(self) -> float:
         if self.rate_planner is not None:
@@ -197,13 +196,24 @@ class ControlCore:
             return np.zeros(4)
         return self._offset_row * self.admittance.yield_m
 
+    def set_force_setpoint(self, force_n: float | None) -> None:
+        """Switch the admittance between the paper's pure admittance (None) and force regulation."""
+        config = self.admittance.config.model_copy(update={"force_setpoint_n": force_n})
+        self.admittance.config = config
+
     # --- planning layer -------------------------------------------------------------------------------
+
+    def set_targets(self, targets: TargetTrajectory) -> None:
+        """New end-effector targets from now on (a mission step); the integral action starts afresh."""
+        self.targets = targets
+        self.target_bias_m = np.zeros(3)
 
     def ee_target(self, t_s: float) -> np.ndarray:
         if self.targets is not None:
             return self.targets.at(t_s)
-        assert self.holder is not None  # the constructor guarantees one of the two
-        return self.holder.plan(t_s).ee_target_m
+        if self.holder is not None:
+            return self.holder.plan(t_s).ee_target_m
+        return np.full(3, np.nan)  # no target yet (a mission before its first flying step)
 
     def plan(self, t_s: float, platform: PlatformMotion, joints: JointState) -> PlanRecord:
         """One planner period: plan from the measured state (see `ControlCoreConfig.plan_nominal`)."""
@@ -218,8 +228,7 @@ class ControlCore:
             J_arm = self.model.ee_jacobian(state.xi)[:, 6:]
             self._offset_row = joint_offsets(J_arm, self.normal, 1.0, self.config.admittance.paper_row_jacobian)
         step: PlannerStep | None = None
-        if self.rate_planner is not None:
-            assert self.targets is not None
+        if self.rate_planner is not None and self.targets is not None:
             start = self._planning_start(t_s, state)
             self._integrate_target_bias(t_s, state)
             targets = self.targets.shifted(self.target_bias_m) if self.target_bias_m.any() else self.targets
@@ -235,8 +244,7 @@ class ControlCore:
                 self._platform_goal(start, step),
             )
             self._u_previous = step.u.copy()
-        elif self.two_stage is not None:
-            assert self.targets is not None
+        elif self.two_stage is not None and self.targets is not None:
             self._references = self.two_stage.plan(t_s, state, platform.velocity_mps, self.targets)
         record = PlanRecord(t_s, self.ee_target(t_s), step, self.contact.in_contact, self.admittance.yield_m)
         self.last_record = record
@@ -300,6 +308,10 @@ class ControlCore:
         beta = min(1.0, self.config.feedback_correction_per_s * self.period_s)
         return IndependentState(reference + beta * (measured.x - reference), measured.roll_pitch_rad)
 
+    @property
+    def has_references(self) -> bool:
+        return self._references is not None
+
     def references(self, t_s: float) -> tuple[PlatformSetpoint, JointReference]:
         """Platform setpoint and joint references q_r,d = q_r + Delta q_r at `t_s`."""
         if self._references is None:
@@ -315,7 +327,14 @@ class ControlCore:
     def arm_command(
         self, t_s: float, joints: JointState, platform: PlatformMotion
     ) -> tuple[JointReference, ServoCommand]:
-        reference = self.references(t_s)[1]
+        """Servo currents for the joint references; before the first plan (on the ground, before a
+        mission's first flying step) the arm holds where it was first measured."""
+        if self._references is None:
+            if self._parked_rad is None:
+                self._parked_rad = joints.q_rad.copy()
+            reference = JointReference.hold(self._parked_rad)
+        else:
+            reference = self.references(t_s)[1]
         return reference, self.arm.step(reference, joints, platform)
 
     # --- statistics -----------------------------------------------------------------------------------

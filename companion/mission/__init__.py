@@ -1,0 +1,1 @@
+"""Missions: the YAML schema, the pre-flight check and the runner that executes them."""

@@ -1,0 +1,93 @@
+"""Can the robot reach a mission's targets? Checked before flight, from the robot description.
+
+For each end-effector target: put the platform where the tool would be at q0 (level, heading along
++x), move it back from the wall until its front ducts keep the safety distance (E33), clamp it into the
+geofence, then solve the arm alone for the target (damped Gauss-Newton within the joint limits). The
+target is reachable if the arm gets the tool within REACH_TOLERANCE_M and the tool stays outside the
+self-collision sphere (E34). Conservative on purpose: it asks only what one simple posture can do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.control.two_stage import TwoStagePlanner
+from companion.mission.schema import ApproachWallStep, FollowStep, GotoEeStep, Mission
+from companion.model.rigid_body import RobotModel
+from companion.robot.description import RobotDescription
+from companion.yamlconfig import FieldPath
+
+REACH_TOLERANCE_M = 0.01
+# Margins: the safety distance of E33 and the self-collision bound of E34 (Table 4), and keeping the
+# platform this far inside its geofence.
+D_WE_MIN_M = 0.215
+EE_PLATFORM_MIN_M = 0.445
+GEOFENCE_MARGIN_M = 0.05
+
+
+def start_positions(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
+    """Platform and tool positions of a mission's start: standing on the floor at the origin, q0."""
+    platform = np.array([0.0, 0.0, robot.platform.landing_gear_depth_m])
+    model = RobotModel(robot)
+    return platform, platform + model.ee_position_body(robot.arm.home_rad)
+
+
+def _targets(mission: Mission, start_ee: np.ndarray) -> list[tuple[FieldPath, np.ndarray]]:
+    targets: list[tuple[FieldPath, np.ndarray]] = []
+    for i, step in enumerate(mission.steps):
+        if isinstance(step, GotoEeStep):
+            origin = start_ee if step.goto_ee.frame == "start" else np.zeros(3)
+            targets.append((("steps", i, "goto_ee", "position_m"), origin + np.asarray(step.goto_ee.position_m)))
+        elif isinstance(step, ApproachWallStep):
+            origin = start_ee if step.approach_wall.frame == "start" else np.zeros(3)
+            targets.append(
+                (("steps", i, "approach_wall", "position_m"), origin + np.asarray(step.approach_wall.position_m))
+            )
+        elif isinstance(step, FollowStep) and step.follow.waypoints is not None:
+            origin = start_ee if step.follow.frame == "start" else np.zeros(3)
+            for k, w in enumerate(step.follow.waypoints):
+                targets.append(
+                    (("steps", i, "follow", "waypoints", k, "position_m"), origin + np.asarray(w.position_m))
+                )
+    return targets
+
+
+def reach_problems(mission: Mission, robot: RobotDescription) -> list[tuple[FieldPath, str]]:
+    model = RobotModel(robot)
+    solver = TwoStagePlanner(model)
+    _, start_ee = start_positions(robot)
+    home_offset = model.ee_position_body(robot.arm.home_rad)
+    fence = mission.limits.geofence
+    lower = np.asarray(fence.min_m) + GEOFENCE_MARGIN_M
+    upper = np.asarray(fence.max_m) - GEOFENCE_MARGIN_M
+    problems = []
+    for field_path, target in _targets(mission, start_ee):
+        platform = target - home_offset
+        if mission.wall is not None:
+            normal = np.asarray(mission.wall.normal) / np.linalg.norm(mission.wall.normal)
+            ducts = platform + robot.duct_centres_m
+            shortfall = D_WE_MIN_M - float(np.min((ducts - np.asarray(mission.wall.point_m)) @ normal))
+            if shortfall > 0.0:
+                platform = platform + (shortfall + 0.005) * normal
+        platform = np.clip(platform, lower, upper)
+        q = solver.arm_inverse_kinematics(platform, 0.0, target)
+        xi = np.concatenate([platform, np.zeros(3), q])
+        miss = float(np.linalg.norm(model.ee_position(xi) - target))
+        reach = float(np.linalg.norm(model.ee_position_body(q)))
+        if miss > REACH_TOLERANCE_M:
+            problems.append(
+                (
+                    field_path,
+                    f"unreachable: with the platform inside the geofence and clear of the wall, "
+                    f"the tool gets no closer than {100 * miss:.0f} cm",
+                )
+            )
+        elif reach < EE_PLATFORM_MIN_M:
+            problems.append(
+                (
+                    field_path,
+                    f"unreachable without the tool coming within {EE_PLATFORM_MIN_M} m of the "
+                    "platform (self-collision bound)",
+                )
+            )
+    return problems

@@ -1,0 +1,101 @@
+"""`companion check FILE`: validate a mission, refuse targets the robot cannot reach, and dry-run it in
+the lockstep simulation, printing what a pilot wants to know before anyone flies it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.mission.reach import reach_problems
+from companion.mission.runner import mission_duration_bound_s
+from companion.mission.schema import Mission, load_mission, located
+from companion.robot.description import load_robot_description
+from companion.yamlconfig import ConfigError
+from sitl.plant.world import WallConfig as WorldWall
+from sitl.scenario import CompanionConfig, Scenario, StartConfig
+
+
+@dataclass(frozen=True)
+class DryRun:
+    outcome: str
+    duration_s: float
+    closest_wall_m: float | None
+    peak_force_n: float
+    max_speed_mps: float
+    events: list[tuple[float, str]]
+    metrics: dict[str, Any]
+
+
+def scenario_for_mission(mission: Mission, path: Path, seed_world: Scenario | None = None) -> Scenario:
+    """The lockstep scenario of a mission: the robot standing on the floor at the origin, the mission's
+    wall in the world, the NMPC flying, the mission's speed cap as the NMPC's velocity bound."""
+    robot = load_robot_description()
+    base = (
+        seed_world
+        if seed_world is not None
+        else Scenario(kind="scenario", schema_version=1, name=mission.name, duration_s=1.0)
+    )
+    world = base.world
+    if mission.wall is not None:
+        world = world.model_copy(
+            update={"wall": WorldWall(enabled=True, point_m=mission.wall.point_m, normal=mission.wall.normal)}
+        )
+    cap = mission.limits.max_speed_mps
+    nmpc = base.companion.nmpc.model_copy(
+        update={"platform_velocity_min_mps": (-cap,) * 3, "platform_velocity_max_mps": (cap,) * 3}
+    )
+    companion = CompanionConfig(planner="nmpc", nmpc=nmpc, mission_file=str(path))
+    start = StartConfig(position_m=(0.0, 0.0, robot.platform.landing_gear_depth_m), airborne=False)
+    return base.model_copy(update={
+        "name": mission.name, "duration_s": mission_duration_bound_s(mission), "world": world,
+        "companion": companion, "start": start,
+    })  # fmt: skip
+
+
+def check_mission(path: Path) -> Mission:
+    """Validate the file and the reachability of every target; raises ConfigError with located messages."""
+    mission, index = load_mission(path)
+    problems = reach_problems(mission, load_robot_description())
+    if problems:
+        raise ConfigError(path, located(path, problems, index))
+    return mission
+
+
+def dry_run(mission: Mission, path: Path, seed: int = 0) -> DryRun:
+    from sitl.run import run_scenario
+
+    scenario = scenario_for_mission(mission, path)
+    output = run_scenario(scenario, seed, Path("out") / f"check-{mission.name}", figures=False)
+    sim_result = output.result
+    rec = sim_result.recording
+    outcome = sim_result.mission_outcome or "incomplete"
+    d_we = rec.vector("truth", "duct_wall_distance_m")
+    closest = float(np.nanmin(d_we)) if np.isfinite(d_we).any() else None
+    force = rec.column("contact", "normal_force_n") if rec.has("contact") else np.zeros(1)
+    speed = np.abs(rec.vector("truth", "platform_velocity_mps")).max(axis=1)
+    return DryRun(
+        outcome,
+        sim_result.simulated_s,
+        closest,
+        float(force.max()),
+        float(speed.max()),
+        sim_result.events,
+        output.metrics,
+    )
+
+
+def summary(mission: Mission, run: DryRun) -> str:
+    lines = [
+        f"mission {mission.name}: {len(mission.steps)} steps, dry run {run.outcome}",
+        f"  duration            {run.duration_s:.1f} s",
+        f"  closest duct-wall   {'-' if run.closest_wall_m is None else f'{run.closest_wall_m:.3f} m (limit 0.215 m)'}",
+        f"  peak contact force  {run.peak_force_n:.2f} N (limit {mission.limits.max_contact_force_n:.1f} N)",
+        f"  peak platform speed {run.max_speed_mps:.2f} m/s (cap {mission.limits.max_speed_mps:.2f} m/s per axis)",
+    ]
+    for t, text in run.events:
+        if text.startswith(("step", "abort")) and not text.endswith("done"):
+            lines.append(f"  {t:7.2f} s  {text}")
+    return "\n".join(lines)
