@@ -18,6 +18,9 @@ from sitl.plant.world import WallConfig as WorldWall
 from sitl.scenario import CompanionConfig, Scenario, StartConfig
 
 
+PLANNER_WALL_MARGIN_M = 0.01
+
+
 @dataclass(frozen=True)
 class DryRun:
     outcome: str
@@ -45,7 +48,13 @@ def scenario_for_mission(mission: Mission, path: Path, seed_world: Scenario | No
         )
     cap = mission.limits.max_speed_mps
     nmpc = base.companion.nmpc.model_copy(
-        update={"platform_velocity_min_mps": (-cap,) * 3, "platform_velocity_max_mps": (cap,) * 3}
+        update={
+            "platform_velocity_min_mps": (-cap,) * 3,
+            "platform_velocity_max_mps": (cap,) * 3,
+            # The planner's duct-wall bound keeps a margin over E33's 0.215 m for the platform's own
+            # tracking error near the wall (measured: 2 mm inside the bound without it, S2-contact).
+            "min_duct_wall_distance_m": 0.215 + PLANNER_WALL_MARGIN_M,
+        }
     )
     companion = CompanionConfig(planner="nmpc", nmpc=nmpc, mission_file=str(path))
     start = StartConfig(position_m=(0.0, 0.0, robot.platform.landing_gear_depth_m), airborne=False)
@@ -75,7 +84,19 @@ def dry_run(mission: Mission, path: Path, seed: int = 0) -> DryRun:
     d_we = rec.vector("truth", "duct_wall_distance_m")
     closest = float(np.nanmin(d_we)) if np.isfinite(d_we).any() else None
     force = rec.column("contact", "normal_force_n") if rec.has("contact") else np.zeros(1)
-    speed = np.abs(rec.vector("truth", "platform_velocity_mps")).max(axis=1)
+    # The speed cap binds the planner, so the peak is taken while it flies (take-off and landing are the
+    # flight controller's own, at MPC_TKO_SPEED and MPC_LAND_SPEED).
+    t = rec.time("truth")
+    starts = [
+        (s, text.split(":", 1)[1])
+        for s, text in sim_result.events
+        if text.startswith("step ") and not text.endswith("done")
+    ]
+    flying = [s for s, kind in starts if kind not in ("takeoff", "land")]
+    landing = [s for s, kind in starts if kind == "land"]
+    begin, end = (flying[0] if flying else np.inf), (landing[0] if landing else np.inf)
+    planned = (t >= begin) & (t <= end)
+    speed = np.abs(rec.vector("truth", "platform_velocity_mps")[planned]).max(axis=1) if planned.any() else np.zeros(1)
     return DryRun(
         outcome,
         sim_result.simulated_s,
@@ -93,7 +114,7 @@ def summary(mission: Mission, run: DryRun) -> str:
         f"  duration            {run.duration_s:.1f} s",
         f"  closest duct-wall   {'-' if run.closest_wall_m is None else f'{run.closest_wall_m:.3f} m (limit 0.215 m)'}",
         f"  peak contact force  {run.peak_force_n:.2f} N (limit {mission.limits.max_contact_force_n:.1f} N)",
-        f"  peak platform speed {run.max_speed_mps:.2f} m/s (cap {mission.limits.max_speed_mps:.2f} m/s per axis)",
+        f"  peak platform speed {run.max_speed_mps:.2f} m/s per axis while planned (cap {mission.limits.max_speed_mps:.2f})",
     ]
     for t, text in run.events:
         if text.startswith(("step", "abort")) and not text.endswith("done"):

@@ -111,6 +111,7 @@ class MissionRunner:
         self._contact_since_s: float | None = None
         self._inside_since_s: float | None = None
         self._target_m: np.ndarray | None = None
+        self._preroll = False
         normal = mission.wall.normal if mission.wall is not None else (-1.0, 0.0, 0.0)
         self.normal = np.asarray(normal, float) / np.linalg.norm(normal)
         self.wall_point = np.asarray(mission.wall.point_m, float) if mission.wall is not None else None
@@ -216,9 +217,12 @@ class MissionRunner:
         """True in OFFBOARD; otherwise stream setpoints (holding here) and ask for OFFBOARD once the
         stream has run for OFFBOARD_PREROLL_S."""
         if obs.mode == "OFFBOARD":
+            if self._preroll:
+                self._preroll, self._target_m = False, None  # the step now sets its own target
             return True
         if self._target_m is None:
             self._hold_here(obs)
+            self._preroll = True
         out.stream_setpoints = True
         if self._streaming_since_s is not None and obs.t_s - self._streaming_since_s >= OFFBOARD_PREROLL_S:
             self._request(obs.t_s, out, FcRequest.OFFBOARD)

@@ -260,8 +260,7 @@ def mission_problems(mission: Mission) -> list[tuple[FieldPath, str]]:
             problems.append(
                 (
                     ("steps", i, "contact", "force_n"),
-                    f"{force} N is above limits.max_contact_force_n "
-                    f"({mission.limits.max_contact_force_n} N)",
+                    f"{force} N is above limits.max_contact_force_n ({mission.limits.max_contact_force_n} N)",
                 )
             )
         if isinstance(step, ApproachWallStep | ContactStep | RetractStep) and mission.wall is None:

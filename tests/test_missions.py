@@ -1,0 +1,108 @@
+"""Mission files: every shipped mission validates and flies its dry run to the end; broken missions are
+refused with the file, the line and the field, a non-zero exit code and no traceback."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from companion.mission.schema import ContactStep, load_mission
+from sitl.mission_check import check_mission, dry_run
+
+REPO = Path(__file__).resolve().parents[1]
+MISSIONS = sorted((REPO / "mission_scripts").glob("*.yaml"))
+GOOD = """kind: mission
+schema_version: 1
+name: probe
+limits:
+  max_contact_force_n: 3.0
+wall:
+  point_m: [1.2, 0.0, 0.0]
+steps:
+  - takeoff: {altitude_m: 1.0}
+  - goto_ee: {position_m: [0.6, 0.0, 1.1]}
+  - approach_wall: {position_m: [1.2, 0.0, 1.1]}
+  - contact: {force_n: 2.0, duration_s: 3.0}
+  - retract
+  - land
+"""
+
+
+def test_every_shipped_mission_is_checked() -> None:
+    assert {p.stem for p in MISSIONS} >= {"inspection", "S1-step", "S2-contact", "S3-four-point", "sitl-demo"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", MISSIONS, ids=[p.stem for p in MISSIONS])
+def test_shipped_mission_validates_and_dry_runs(path: Path) -> None:
+    mission = check_mission(path)
+    run = dry_run(mission, path)
+    assert run.outcome == "done", run.events[-5:]
+    if run.closest_wall_m is not None:
+        assert run.closest_wall_m >= 0.215
+    assert run.peak_force_n <= mission.limits.max_contact_force_n
+    if any(isinstance(step, ContactStep) for step in mission.steps):
+        assert run.peak_force_n > 0.3  # the tool really touched the wall
+
+
+def test_inspection_touches_three_points_at_their_forces() -> None:
+    mission, _ = load_mission(REPO / "mission_scripts" / "inspection.yaml")
+    forces = [s.contact.force_n for s in mission.steps if isinstance(s, ContactStep)]
+    assert forces == [1.0, 1.5, 2.0]
+
+
+def _check(tmp_path: Path, text: str) -> subprocess.CompletedProcess[str]:
+    path = tmp_path / "mission.yaml"
+    path.write_text(text, encoding="utf-8")
+    return subprocess.run(
+        [sys.executable, "-m", "companion.cli", "check", str(path), "--no-dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+        check=False,
+    )
+
+
+def _line(text: str, needle: str) -> int:
+    return next(i for i, line in enumerate(text.splitlines(), start=1) if needle in line)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field", "needle", "why"),
+    [
+        ("{altitude_m: 1.0}", "{altitude_m: 1.0, speed: 2}", "steps.0.takeoff.speed", "speed: 2", "unknown key"),
+        ("duration_s: 3.0", "duration_s: three", "steps.3.contact.duration_s", "three", "valid number"),
+        (
+            "  - goto_ee: {position_m: [0.6, 0.0, 1.1]}",
+            "  - goto_ee: {tolerance_m: 0.05}",
+            "steps.1.goto_ee.position_m",
+            "tolerance_m: 0.05",
+            "required field is missing",
+        ),
+        ("[0.6, 0.0, 1.1]", "[4.0, 0.0, 1.1]", "steps.1.goto_ee.position_m", "[4.0, 0.0, 1.1]", "unreachable"),
+        ("force_n: 2.0", "force_n: 4.5", "steps.3.contact.force_n", "force_n: 4.5", "above limits.max_contact_force_n"),
+        ("  - retract\n", "  - retreat\n", "steps.4", "retreat", "a step is one key of"),
+    ],
+    ids=["unknown-key", "wrong-type", "missing-field", "unreachable", "force-above-limit", "unknown-step"],
+)
+def test_a_broken_mission_names_file_line_and_field(
+    tmp_path: Path, old: str, new: str, field: str, needle: str, why: str
+) -> None:
+    assert old in GOOD
+    text = GOOD.replace(old, new, 1)
+    done = _check(tmp_path, text)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    expected = rf"mission.yaml:{_line(text, needle)}: {re.escape(field)}: .*{re.escape(why)}"
+    assert re.search(expected, done.stderr), done.stderr
+
+
+def test_the_probe_mission_itself_is_valid(tmp_path: Path) -> None:
+    done = _check(tmp_path, GOOD)
+    assert done.returncode == 0, done.stderr
+    assert "every target reachable" in done.stdout
