@@ -17,7 +17,6 @@ from companion.yamlconfig import ConfigError
 from sitl.plant.world import WallConfig as WorldWall
 from sitl.scenario import CompanionConfig, Scenario, StartConfig
 
-
 PLANNER_WALL_MARGIN_M = 0.01
 
 
@@ -114,7 +113,8 @@ def summary(mission: Mission, run: DryRun) -> str:
         f"  duration            {run.duration_s:.1f} s",
         f"  closest duct-wall   {'-' if run.closest_wall_m is None else f'{run.closest_wall_m:.3f} m (limit 0.215 m)'}",
         f"  peak contact force  {run.peak_force_n:.2f} N (limit {mission.limits.max_contact_force_n:.1f} N)",
-        f"  peak platform speed {run.max_speed_mps:.2f} m/s per axis while planned (cap {mission.limits.max_speed_mps:.2f})",
+        f"  peak platform speed {run.max_speed_mps:.2f} m/s per axis while planned "
+        f"(cap {mission.limits.max_speed_mps:.2f})",
     ]
     for t, text in run.events:
         if text.startswith(("step", "abort")) and not text.endswith("done"):
