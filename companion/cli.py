@@ -7,6 +7,8 @@ Sub-commands:
   compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
+  plot RUN             paper-style figures from a flight log (.mcap, lockstep, SITL or flight)
+  report RUN           the metrics of a flight log
 
 Exit codes: 0 success, 1 a run failed its own checks or crashed, 2 a usage or configuration mistake
 (the message names the file, line and field).
@@ -76,6 +78,11 @@ def _parser() -> argparse.ArgumentParser:
     tune_clik.add_argument("--gains", type=float, nargs="+", default=[0.5, 1.0, 1.25, 1.5, 1.75, 2.0, 3.0, 4.0])
     tune_clik.add_argument("--seed", type=int, default=0)
 
+    from companion.flightlog.cli import add_plot_arguments, add_report_arguments
+
+    add_plot_arguments(commands.add_parser("plot", help="paper-style figures from a flight log"))
+    add_report_arguments(commands.add_parser("report", help="metrics of a flight log"))
+
     bench = commands.add_parser("bench", help="benchmarks that print numbers")
     bench_kinds = bench.add_subparsers(dest="bench", metavar="BENCH")
     bench_sim = bench_kinds.add_parser("sim", help="real-time factor of the lockstep simulation")
@@ -100,6 +107,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _compare(args)
         if args.command == "tune" and args.tune == "clik":
             return _tune_clik(args)
+        if args.command in ("plot", "report"):
+            from companion.flightlog.cli import plot_main, report_main
+
+            return plot_main(args) if args.command == "plot" else report_main(args)
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -1,5 +1,6 @@
 """Run a scenario in the lockstep simulation and write its outputs: `metrics.json`, the recording
-(`recording.npz`) and the figures, into one folder per run."""
+(`recording.npz`), the flight log (`log.mcap`, readable by Foxglove and `companion report`) and the
+figures, into one folder per run."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ import numpy as np
 
 from companion.analysis.figures import write_figures
 from companion.analysis.metrics import SafetyLimits, WallGeometry, metrics_document
+from companion.flightlog.cli import LOG_FILENAME
+from companion.flightlog.schemas import RunInfo
+from companion.flightlog.writer import write_recording
 from companion.robot.description import RobotDescription, load_robot_description
 from sitl.lockstep import LockstepSimulation, RunResult
 from sitl.scenario import Scenario
@@ -24,14 +28,6 @@ class RunOutput:
     metrics: dict[str, Any]
     folder: Path
     figures: list[Path]
-
-
-def safety_limits(robot: RobotDescription) -> SafetyLimits:
-    return SafetyLimits(
-        joint_lower_rad=robot.arm.lower_limit_rad,
-        joint_upper_rad=robot.arm.upper_limit_rad,
-        joint_speed_radps=robot.arm.max_speed_radps,
-    )
 
 
 def wall_geometry(scenario: Scenario) -> WallGeometry | None:
@@ -57,7 +53,7 @@ def run_scenario(
         planner=result.recording.meta.get("planner", "holder"),
         seed=seed,
         duration_s=scenario.duration_s,
-        limits=safety_limits(robot),
+        limits=SafetyLimits.for_robot(robot),
         wall=wall,
         real_time_factor=result.real_time_factor,
         from_s=scenario.metrics_from_s,
@@ -67,6 +63,26 @@ def run_scenario(
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     result.recording.save(out_dir / "recording.npz")
     (out_dir / "events.txt").write_text("".join(f"{t:9.3f} s  {text}\n" for t, text in result.events), encoding="utf-8")
+    info = RunInfo(
+        source="lockstep",
+        scenario=scenario.name,
+        planner=metrics["planner"],
+        seed=seed,
+        duration_s=scenario.duration_s,
+        metrics_from_s=scenario.metrics_from_s,
+        real_time_factor=result.real_time_factor,
+        wall_point_m=None if wall is None else tuple(wall.point_m),
+        wall_normal=None if wall is None else tuple(wall.normal),
+    )
+    write_recording(
+        result.recording,
+        result.events,
+        out_dir / LOG_FILENAME,
+        info.to_metadata(),
+        robot=robot,
+        armed_at_start=scenario.start.airborne,
+        overwrite=True,
+    )
     paths = (
         write_figures(result.recording, out_dir, scenario.name, None if wall is None else wall.normal)
         if figures

@@ -31,12 +31,15 @@ import math
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from companion import __version__
 from companion.analysis.recording import AXES, Recording
+
+if TYPE_CHECKING:
+    from companion.robot.description import RobotDescription
 
 # A target change larger than this starts a new segment (m).
 SEGMENT_CHANGE_M = 1e-3
@@ -64,6 +67,15 @@ class SafetyLimits:
     d_we_min_m: float = 0.215
     ee_platform_min_m: float = 0.445
     tolerance: float = 1e-6
+
+    @classmethod
+    def for_robot(cls, robot: RobotDescription) -> SafetyLimits:
+        """The robot's joint range and speed with Table 4's platform and distance bounds."""
+        return cls(
+            joint_lower_rad=robot.arm.lower_limit_rad,
+            joint_upper_rad=robot.arm.upper_limit_rad,
+            joint_speed_radps=robot.arm.max_speed_radps,
+        )
 
 
 @dataclass(frozen=True)
