@@ -7,6 +7,8 @@ Sub-commands:
   compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
+  sweep FILE           a campaign of lockstep runs on Dask (robustness, weight grids); resumable
+  sweep-report RESULTS medians and 95 % intervals per planner and metric, with plots
   plot RUN             paper-style figures from a flight log (.mcap, lockstep, SITL or flight)
   report RUN           the metrics of a flight log
 
@@ -83,6 +85,8 @@ def _parser() -> argparse.ArgumentParser:
     add_plot_arguments(commands.add_parser("plot", help="paper-style figures from a flight log"))
     add_report_arguments(commands.add_parser("report", help="metrics of a flight log"))
 
+    _add_sweep_commands(commands)
+
     bench = commands.add_parser("bench", help="benchmarks that print numbers")
     bench_kinds = bench.add_subparsers(dest="bench", metavar="BENCH")
     bench_sim = bench_kinds.add_parser("sim", help="real-time factor of the lockstep simulation")
@@ -90,6 +94,16 @@ def _parser() -> argparse.ArgumentParser:
     bench_sim.add_argument("--repeat", type=int, default=3, help="runs to time; the best is reported (default 3)")
     bench_sim.add_argument("--seed", type=int, default=0)
     return parser
+
+
+def _add_sweep_commands(commands: Any) -> None:
+    """`sweep` and `sweep-report` live in the SITL world; on the robot (no `sitl`) they are absent."""
+    try:
+        from sitl.sweep_cli import add_sweep_arguments, add_sweep_report_arguments
+    except ModuleNotFoundError:
+        return
+    add_sweep_arguments(commands.add_parser("sweep", help="run a campaign of lockstep runs on Dask"))
+    add_sweep_report_arguments(commands.add_parser("sweep-report", help="robustness report from a results table"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -107,6 +121,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _compare(args)
         if args.command == "tune" and args.tune == "clik":
             return _tune_clik(args)
+        if args.command in ("sweep", "sweep-report"):
+            from sitl.sweep_cli import sweep_main, sweep_report_main
+
+            return sweep_main(args) if args.command == "sweep" else sweep_report_main(args)
         if args.command in ("plot", "report"):
             from companion.flightlog.cli import plot_main, report_main
 

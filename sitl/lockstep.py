@@ -87,13 +87,20 @@ def target_trajectory(scenario: Scenario, robot: RobotDescription) -> TargetTraj
     )
 
 
+LOCKSTEP_NMPC_DEADLINE_S = 1e6
+"""No deadline in lockstep (s): deadline misses are the wire-level runtime's, and fault injection's, to show."""
+
+
 def rate_planner(scenario: Scenario, model: RobotModel, surface: SurfacePlane | None) -> RatePlanner | None:
     """The NMPC, built only when the scenario asks for it (it compiles its problem once)."""
     if scenario.companion.planner != "nmpc":
         return None
     from companion.control.nmpc_rate import NmpcRatePlanner  # built on demand: CasADi compiles its problem
 
-    return NmpcRatePlanner(model, scenario.companion.nmpc, surface, scenario.companion.target_preview)
+    # Simulated time stands still while the solver runs: a wall-clock deadline would make the run depend
+    # on how loaded the machine is (design.md decision 15). Solve times are still measured and reported.
+    nmpc = scenario.companion.nmpc.model_copy(update={"deadline_s": LOCKSTEP_NMPC_DEADLINE_S})
+    return NmpcRatePlanner(model, nmpc, surface, scenario.companion.target_preview)
 
 
 def platform_motion(telemetry: Telemetry) -> PlatformMotion:
