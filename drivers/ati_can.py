@@ -392,7 +392,7 @@ class AtiNetCanSensor:
                 self._in_flight.append(now)
                 if await self._try_send(request):
                     self._counters.requests_sent += 1
-                else:
+                elif self._in_flight:  # a reply (or close) may have consumed the entry during the send
                     self._in_flight.pop()
             next_s += period_s
             lag_s = loop.time() - next_s
@@ -577,7 +577,8 @@ class AtiNetCanSensor:
                 self._pending = pending = _Pending(ids, loop.create_future())
                 try:
                     await self._send(request)
-                    frames = await asyncio.wait_for(pending.future, self.config.response_timeout_s)
+                    async with asyncio.timeout(self.config.response_timeout_s):
+                        frames = await pending.future
                     return parse(self._base, frames if n_frames > 1 else frames[0])
                 except TimeoutError:
                     self._counters.missed_responses += 1

@@ -1,11 +1,11 @@
 """Async driver of the arm's Dynamixel XM430-W350 servos, over dynamixel-sdk (Protocol 2.0).
 
-The SDK's calls block and busy-wait for replies (one core at 100 % while waiting, protocols.md b.8), so
-every SDK call runs in one dedicated worker thread, which alone owns the port, and every call is bounded
-from the event loop by a timeout. The SDK reports failures as result codes; they become typed errors
-here: no or broken reply -> `DynamixelTimeoutError` (a `DeviceTimeoutError`), an error number in a
-status packet -> `DynamixelStatusError` (a `DeviceError`), each carrying the servo id, the call and the
-code. Units are SI at this boundary: rad, rad/s, A.
+The SDK's calls block, and as shipped busy-wait for replies (protocols.md b.8; here the port gets a short read
+timeout, so the wait sleeps in select() instead), so every SDK call runs in one dedicated worker thread, which
+alone owns the port, and every call is bounded from the event loop by a timeout. The SDK reports failures as
+result codes; they become typed errors here: no or broken reply -> `DynamixelTimeoutError` (a
+`DeviceTimeoutError`), an error number in a status packet -> `DynamixelStatusError` (a `DeviceError`), each
+carrying the servo id, the call and the code. Units are SI at this boundary: rad, rad/s, A.
 
 Safety rules kept here, because the servos make them easy to get wrong:
 * EEPROM items (Operating Mode, Return Delay Time) are written with torque off, and only when they differ
@@ -42,12 +42,19 @@ from drivers.errors import DeviceError, DeviceTimeoutError, DriverError
 _log = logging.getLogger(__name__)
 T = TypeVar("T")
 
+# How long one of the SDK's port reads may wait for its bytes (s); well under its packet timeout (b.8).
+SERIAL_POLL_TIMEOUT_S = 0.002
 # Baud rates the SDK's PortHandler accepts (anything else makes setBaudRate return False; b.8).
 SDK_BAUD_RATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600, 1_000_000,
                   1_152_000, 2_000_000, 2_500_000, 3_000_000, 3_500_000, 4_000_000)  # fmt: skip
 # Rearm the bus watchdog when the bus was idle for this fraction of its period: the servos may have
 # stopped already, and a sync write into a fired watchdog is ignored silently.
 _WATCHDOG_REARM_FRACTION = 0.8
+# The host cannot see every gap the servos saw (its clock is not theirs; a reply can be late on either
+# side), so every this many state reads the Bus Watchdog item itself is read: -1 means it fired, the
+# goals are being ignored, and the next goal write re-arms it. 10 Hz at 200 Hz costs ~1 ms per check.
+_WATCHDOG_CHECK_EVERY = 20
+_WATCHDOG_FIRED = -1
 
 
 # --- errors ---------------------------------------------------------------------------------------
@@ -179,6 +186,7 @@ class DynamixelBus:
         self._readers: dict[tuple[int, int], Any] = {}
         self._link = _Link()
         self._watchdog_armed = False
+        self._reads_since_watchdog_check = 0
         self.watchdog_rearms = 0
         """How often `write_goal_currents` re-armed a possibly fired bus watchdog."""
 
@@ -324,7 +332,10 @@ class DynamixelBus:
         bound_s = self.config.call_timeout_s if timeout_s is None else timeout_s
         future = asyncio.get_running_loop().run_in_executor(self._executor, self._guarded, call, fn)
         try:
-            return await asyncio.wait_for(future, bound_s)
+            # Not asyncio.wait_for: on Python 3.11 it can swallow a cancellation that arrives as the
+            # future completes, and the caller's task (a 200 Hz loop) then never stops.
+            async with asyncio.timeout(bound_s):
+                return await future
         except DriverError:
             raise
         except TimeoutError:
@@ -365,6 +376,10 @@ class DynamixelBus:
         self._ph = sdk.PacketHandler(2.0)
         if not self._port.setBaudRate(self.config.baud_rate):
             raise DynamixelPortError(f"open: the SDK refused baud rate {self.config.baud_rate}")
+        # The SDK opens the port with timeout=0 and polls it in a loop: a core at 100 % and the GIL taken
+        # from the event loop thousands of times per reply. A short read timeout makes each poll wait in
+        # select() for the bytes it asked for instead; the SDK's own packet timeout still ends a wait.
+        self._port.ser.timeout = SERIAL_POLL_TIMEOUT_S
         self._readers.clear()
 
     def _close_blocking(self) -> None:
@@ -449,6 +464,7 @@ class DynamixelBus:
         sent_s = time.monotonic()
         blocks, errors = self._sync_read_blocking("read_state", start, dxl.PRESENT_BLOCK_SIZE)
         done_s = time.monotonic()
+        self._check_watchdog_blocking()
         counts, unit = self.servo.encoder_counts_per_rev, self.servo.current_unit_a
         return ServoStates(
             servo_ids=self.config.servo_ids,
@@ -459,6 +475,24 @@ class DynamixelBus:
             read_time_s=sent_s,
             round_trip_s=done_s - sent_s,
         )
+
+    def _check_watchdog_blocking(self) -> None:
+        """Every `_WATCHDOG_CHECK_EVERY` reads: has a servo's bus watchdog fired? (then re-arm on write)"""
+        if not self._watchdog_armed or self.config.bus_watchdog_s is None:
+            return
+        self._reads_since_watchdog_check += 1
+        if self._reads_since_watchdog_check < _WATCHDOG_CHECK_EVERY:
+            return
+        self._reads_since_watchdog_check = 0
+        blocks, _ = self._sync_read_blocking("read_state", dxl.BUS_WATCHDOG.address, 1)
+        fired = [
+            i
+            for i, b in zip(self.config.servo_ids, blocks, strict=True)
+            if dxl.BUS_WATCHDOG.decode(b) == _WATCHDOG_FIRED
+        ]
+        if fired:
+            _log.warning("Dynamixel bus watchdog fired on servos %s unnoticed: re-arming", fired)
+            self._link.suspect = True
 
     def _write_goals_blocking(self, units: Sequence[int], rearm: bool) -> None:
         n = len(units)

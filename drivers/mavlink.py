@@ -755,12 +755,14 @@ class FlightControllerLink:
                 self._acks_in_progress.discard(command)
                 self._send_command_long(command, params, attempt)
                 try:
-                    ack = await asyncio.wait_for(asyncio.shield(fut), cfg.command_timeout_s)
+                    async with asyncio.timeout(cfg.command_timeout_s):
+                        ack = await asyncio.shield(fut)
                 except TimeoutError:
                     if command not in self._acks_in_progress:
                         continue  # silence: retransmit with the next confirmation number
                     try:  # IN_PROGRESS came: wait for the final result without retransmitting
-                        ack = await asyncio.wait_for(fut, cfg.command_in_progress_timeout_s)
+                        async with asyncio.timeout(cfg.command_in_progress_timeout_s):
+                            ack = await fut
                     except TimeoutError:
                         raise CommandTimeoutError(command, attempt + 1) from None
                 finally:
@@ -1174,7 +1176,8 @@ class FlightControllerLink:
         entry = (predicate, fut)
         self._waiters.append(entry)
         try:
-            await asyncio.wait_for(fut, timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await fut
         except TimeoutError:
             raise LinkTimeoutError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
         finally:

@@ -397,10 +397,10 @@ class NatNetClient:
         loop = asyncio.get_running_loop()
         cfg = self.config
         try:
-            infos = await asyncio.wait_for(
-                loop.getaddrinfo(cfg.server_address, cfg.command_port, family=socket.AF_INET, type=socket.SOCK_DGRAM),
-                cfg.connect_timeout_s,
-            )
+            async with asyncio.timeout(cfg.connect_timeout_s):
+                infos = await loop.getaddrinfo(
+                    cfg.server_address, cfg.command_port, family=socket.AF_INET, type=socket.SOCK_DGRAM
+                )
             self._server = (str(infos[0][4][0]), cfg.command_port)
             transport, _ = await loop.create_datagram_endpoint(
                 lambda: _Endpoint(self._on_datagram), local_addr=(cfg.local_address, 0), family=socket.AF_INET
@@ -484,7 +484,8 @@ class NatNetClient:
         """The next sample accepted after this call; `StaleDataError` if none within `timeout_s`."""
         event = self._new_sample
         try:
-            await asyncio.wait_for(event.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await event.wait()
         except TimeoutError:
             raise StaleDataError(f"no new pose of rigid body {self.rigid_body_id} within {timeout_s} s") from None
         if self._latest is None:  # closed while waiting
@@ -527,7 +528,8 @@ class NatNetClient:
                 self._waiters[reply] = future
                 self._send(message_id, payload)
                 try:
-                    return await asyncio.wait_for(future, cfg.request_timeout_s)
+                    async with asyncio.timeout(cfg.request_timeout_s):
+                        return await future
                 except TimeoutError:
                     continue
                 finally:
@@ -543,7 +545,8 @@ class NatNetClient:
             self._waiters[MessageId.NAT_SERVERINFO] = future
             self._send(MessageId.NAT_CONNECT, connect)
             try:
-                await asyncio.wait_for(future, cfg.connect_timeout_s)
+                async with asyncio.timeout(cfg.connect_timeout_s):
+                    await future
                 return
             except TimeoutError:
                 continue

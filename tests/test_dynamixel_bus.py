@@ -393,6 +393,26 @@ async def test_watchdog_after_a_gap_without_traffic_is_rearmed() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_watchdog_fired_unnoticed_is_found_by_reading_it_and_rearmed() -> None:
+    # The servo saw a gap the host did not (its clock, a late byte): the goals are being ignored.
+    with running_bus() as (emulator, backend):
+        async with DynamixelBus(config(emulator, bus_watchdog_s=0.1), SPEC) as bus:
+            await bus.bring_up()
+            await bus.write_goal_currents([0.1] * 4)
+            emulator.write_register(3, dxl.BUS_WATCHDOG, -1)
+            await bus.write_goal_currents([0.2] * 4)  # no gap, no failure: ignored by servo 3
+            await bus.read_state()
+            assert backend.commanded_current_a[2] == 0.0  # stopped by its watchdog
+            for _ in range(20):  # one watchdog check per 20 state reads
+                await bus.read_state()
+            await bus.write_goal_currents([0.2] * 4)
+            await bus.read_state()
+            assert backend.commanded_current_a == pytest.approx([0.2] * 4, abs=SPEC.current_unit_a)
+            assert bus.watchdog_rearms == 1
+            assert emulator.read_register(3, dxl.BUS_WATCHDOG) == 5  # 0.1 s in 20 ms units
+
+
+@pytest.mark.asyncio
 async def test_one_silent_servo_names_itself() -> None:
     with running_bus() as (emulator, _):
         async with DynamixelBus(config(emulator), SPEC) as bus:
