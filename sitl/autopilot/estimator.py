@@ -3,11 +3,13 @@
 The IMU propagates attitude (gyro minus bias), velocity and position (specific force rotated to the
 world, gravity added, accelerometer bias removed). Position fixes (vision from the mocap, or simulated
 GNSS) arrive late and stamped with their capture time: each is compared with the *buffered* estimate at
-that time, as EKF2 fuses on its delayed horizon, and the correction is applied to the present estimate
-and to the buffered history. The correction gains are those of a third-order observer with a triple
-pole (position, velocity, accelerometer bias), per second of fix interval; vision attitude corrects the
-attitude and gyro bias the same way. Without any attitude aiding, the accelerometer's gravity direction
-keeps roll and pitch (a Mahony-style correction, valid near hover).
+that time, as EKF2 fuses on its delayed horizon. The correction belongs to the capture time: it is
+carried forward through the buffered history to the present (a velocity correction has moved the
+position since, a bias correction both), so the delay drops out of the error dynamics. The position
+gains place the poles of the discrete third-order observer (position, velocity, accelerometer bias) at
+the fix interval, stable at any aiding rate (see `position_correction_gains`); vision attitude corrects
+the attitude and gyro bias with gains per second of fix interval. Without any attitude aiding, the
+accelerometer's gravity direction keeps roll and pitch (a Mahony-style correction, valid near hover).
 """
 
 from __future__ import annotations
@@ -36,6 +38,11 @@ HISTORY_S = 0.3
 # Position observer pole (rad/s): fast enough to follow the mocap's 120 Hz fixes, slow enough that the
 # IMU, not the fix, carries the motion between them.
 POSITION_POLE_RADPS = 5.0
+# Fix intervals the position gains are designed for (s). Below: fixes faster than 1 kHz are treated as
+# 1 kHz (small gains, still stable). Above: a gap longer than the aiding timeout is an outage, not a
+# sampling period; the first fix after it is corrected as at 2 Hz (nearly dead-beat).
+MIN_FIX_INTERVAL_S = 1e-3
+MAX_FIX_INTERVAL_S = 0.5
 # Attitude and gyro-bias correction rates from vision attitude (1/s).
 ATTITUDE_GAIN_PER_S = 2.0
 GYRO_BIAS_GAIN_PER_S = 0.2
@@ -75,6 +82,24 @@ class FixMask:
     @staticmethod
     def from_ev_ctrl(bits: int) -> FixMask:
         return FixMask(horizontal=bool(bits & 1), vertical=bool(bits & 2), yaw=bool(bits & 8))
+
+
+def position_correction_gains(interval_s: float, pole_radps: float = POSITION_POLE_RADPS) -> tuple[float, float, float]:
+    """Per-fix gains (position 1, velocity 1/s, accelerometer bias 1/s^2) for fixes `interval_s` apart.
+
+    Per axis, the error x = (position, velocity, -accelerometer bias) of the estimate goes from one
+    capture time to the next as x <- A (I - K C) x, with A = [[1, T, T^2/2], [0, 1, T], [0, 0, 1]],
+    C = [1, 0, 0] and K these gains. With s = z - 1, det(zI - A (I - K C)) is
+        s^3 + (Kp + T Kv + T^2 Kb / 2) s^2 + (T Kv + 3/2 T^2 Kb) s + T^2 Kb,
+    and matching it to (s + b)^3, a triple pole at z0 = exp(-w T) (b = 1 - z0, the continuous pole -w
+    sampled at T), gives
+        Kp = 1 - z0^3,   Kv = 3/2 b^2 (2 - b) / T,   Kb = b^3 / T^2.
+    0 < z0 < 1 for every T > 0, so the observer is stable at any rate; Kp < 1 never over-corrects. For
+    w T << 1 they tend to the continuous design's 3 w T, 3 w^2 T, w^3 T, whose Kp = 1.5 at 10 Hz
+    puts a pole at z = -0.84 (each GNSS fix overshoots, and its noise rings at 5 Hz).
+    """
+    b = -math.expm1(-pole_radps * interval_s)
+    return 1.0 - (1.0 - b) ** 3, 1.5 * b * b * (2.0 - b) / interval_s, b**3 / interval_s**2
 
 
 class Estimator:
@@ -147,9 +172,11 @@ class Estimator:
         if dt <= 0.0 or not 0.8 * g < norm < 1.2 * g:
             return  # accelerating hard: the specific force is not the gravity direction
         up_body = quat_to_matrix(self.quat).T @ np.array([0.0, 0.0, 1.0])
+        # A body rotation r turns the estimated up (in the body frame) by up x r; r = k dt (measured x up)
+        # turns it toward the measured one. (The opposite sign doubles a tilt error every 1.4 s.)
         error = cross3(accel_mps2 / norm, up_body)
         self.quat = quat_normalize(
-            quat_multiply(self.quat, quat_from_rotation_vector(-GRAVITY_TILT_GAIN_PER_S * dt * error))
+            quat_multiply(self.quat, quat_from_rotation_vector(GRAVITY_TILT_GAIN_PER_S * dt * error))
         )
 
     # --- corrections -----------------------------------------------------------------------------------
@@ -212,19 +239,27 @@ class Estimator:
     def _correct_position(
         self, capture_time_s: float, past_position: np.ndarray, position_m: np.ndarray, mask: FixMask
     ) -> None:
-        interval = min(max(capture_time_s - self._last_position_fix_s, 1e-3), 0.1)
+        interval = min(max(capture_time_s - self._last_position_fix_s, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
         self._last_position_fix_s = max(self._last_position_fix_s, capture_time_s)
         error = position_m - past_position
         if not mask.horizontal:
             error[0:2] = 0.0
         if not mask.vertical:
             error[2] = 0.0
-        w = POSITION_POLE_RADPS
-        dp, dv = (3.0 * w * interval) * error, (3.0 * w * w * interval) * error
-        self.accel_bias_world -= (w**3 * interval) * error
-        self.position = self.position + dp
-        self.velocity = self.velocity + dv
-        self._history = [(t, p + dp, v + dv, q) for t, p, v, q in self._history]
+        k_p, k_v, k_b = position_correction_gains(interval)
+        dp, dv, da = k_p * error, k_v * error, k_b * error
+        self.accel_bias_world = self.accel_bias_world - da
+
+        def carried(t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # Made at the capture time, the correction has since moved a sample taken tau later by
+            # dv tau + da tau^2 / 2 and its velocity by da tau (exact: the prediction integrates a
+            # constant acceleration change exactly).
+            tau = t - capture_time_s
+            return p + dp + (dv + (0.5 * tau) * da) * tau, v + dv + da * tau
+
+        self._history = [(t, *carried(t, p, v), q) for t, p, v, q in self._history]
+        now = self.t_s if self.t_s is not None else capture_time_s
+        self.position, self.velocity = carried(now, self.position, self.velocity)
 
     def _correct_attitude(
         self, capture_time_s: float, past_quat: np.ndarray, quaternion_wxyz: np.ndarray, use_yaw: bool
