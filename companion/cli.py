@@ -4,9 +4,12 @@ Sub-commands:
   sim [SCENARIO ...]   simulate scenarios in lockstep (default: the hover and platform-step demo) and
                        write metrics.json, the recording and figures per run
   check FILE           validate a mission (schema, reachability) and dry-run it in lockstep
+  sitl --mission FILE  fly a mission over the wire against a SITL world started for it
+  run --config FILE    the robot's runtime (systemd starts it): links up, fly the mission, exit
   compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
+  bench loops          the runtime's timing in a SITL flight (arm loop, setpoints, mocap latency, NMPC)
   sweep FILE           a campaign of lockstep runs on Dask (robustness, weight grids); resumable
   sweep-report RESULTS medians and 95 % intervals per planner and metric, with plots
   plot RUN             paper-style figures from a flight log (.mcap, lockstep, SITL or flight)
@@ -67,6 +70,11 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument("--no-dry-run", action="store_true", help="validate only (schema and reachability)")
     check.add_argument("--seed", type=int, default=0)
 
+    from companion.runtime.cli import add_bench_loops_arguments, add_run_arguments, add_sitl_arguments
+
+    add_sitl_arguments(commands.add_parser("sitl", help="fly a mission over the wire against a SITL world"))
+    add_run_arguments(commands.add_parser("run", help="the robot's runtime: links up, fly the mission, exit"))
+
     compare = commands.add_parser("compare", help="NMPC against CLIK on the same scenarios and seeds (Table 6)")
     compare.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="e.g. S3 S4")
     compare.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds to run (default 0)")
@@ -93,6 +101,7 @@ def _parser() -> argparse.ArgumentParser:
     bench_sim.add_argument("--scenario", default="hover", help="scenario to time (default hover)")
     bench_sim.add_argument("--repeat", type=int, default=3, help="runs to time; the best is reported (default 3)")
     bench_sim.add_argument("--seed", type=int, default=0)
+    add_bench_loops_arguments(bench_kinds.add_parser("loops", help="the runtime's loop timing in a SITL flight"))
     return parser
 
 
@@ -115,6 +124,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sim(args)
         if args.command == "bench" and args.bench == "sim":
             return _bench_sim(args)
+        if args.command in ("run", "sitl") or (args.command == "bench" and args.bench == "loops"):
+            from companion.runtime import cli as runtime_cli
+
+            if args.command == "run":
+                return runtime_cli.run_main(args)
+            return runtime_cli.sitl_main(args) if args.command == "sitl" else runtime_cli.bench_loops_main(args)
         if args.command == "check":
             return _check(args)
         if args.command == "compare":

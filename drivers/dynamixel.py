@@ -21,10 +21,12 @@ Safety rules kept here, because the servos make them easy to get wrong:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import math
 import termios
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -159,6 +161,26 @@ class ServoStates:
 
 
 @dataclass
+class CurrentLoopStats:
+    """How `run_current_loop` kept time: periods between cycle starts (the last `history` of them)."""
+
+    periods_s: list[float] = field(default_factory=list)
+    overruns: int = 0
+    read_failures: int = 0
+    hardware_error_bits: tuple[int, ...] = ()
+    """Hardware Error Status (70) per servo, read whenever a status packet carries the Alert bit."""
+    history: int = 10_000
+    _last_s: float | None = None
+
+    def tick(self, now_s: float) -> None:
+        if self._last_s is not None:
+            self.periods_s.append(now_s - self._last_s)
+            if len(self.periods_s) > 2 * self.history:
+                del self.periods_s[: -self.history]
+        self._last_s = now_s
+
+
+@dataclass
 class _Link:
     """State the worker thread updates after each transaction."""
 
@@ -271,20 +293,62 @@ class DynamixelBus:
     async def write_goal_currents(self, current_a: Sequence[float]) -> None:
         """Sync write of Goal Current (102), one value per servo in joint order (A), each clipped to
         the current limit. Raises ValueError on a wrong count or a non-finite value (nothing sent)."""
+        units = self._goal_units(current_a)
+        rearm = self._rearm_if_needed()
+        await self._run("write_goal_currents", lambda: self._write_goals_blocking(units, rearm))
+
+    async def run_current_loop(
+        self,
+        period_s: float,
+        step: Callable[[ServoStates], Sequence[float]],
+        stop: threading.Event,
+        on_read_failure: Callable[[DriverError, int], None] | None = None,
+        max_failures: int = 10,
+        stats: CurrentLoopStats | None = None,
+    ) -> CurrentLoopStats:
+        """Run a current control loop in the bus's own thread until `stop` is set (or the task is
+        cancelled): every `period_s`, sync read -> `step(states)` -> sync write of its goal currents.
+
+        The loop's timing then depends on the OS's thread wake-ups, not on how busy the event loop is
+        (a 200 Hz loop with two event-loop round trips per period fell to 150 Hz with 18 ms p99 jitter
+        in SITL, and the arm went unstable). `step` runs on the bus thread: keep it short and make what
+        it shares with other threads safe to read while replaced. A failed read skips the write (the
+        servos' bus watchdog stops them if it lasts); `max_failures` in a row raise the last error.
+        The loop's timing goes into `stats` (a new one if None), also when it ends by an error.
+        """
+        if self._executor is None:
+            raise DynamixelPortError("run_current_loop: the Dynamixel bus is not open")
+        future = asyncio.wrap_future(
+            self._executor.submit(
+                self._current_loop_blocking, period_s, step, stop, on_read_failure, max_failures, stats
+            )
+        )
+        try:
+            return await asyncio.shield(future)
+        except asyncio.CancelledError:
+            stop.set()  # the loop ends within a period; wait for it so the port is free for close()
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(max(1.0, 5 * period_s)):
+                    await future
+            raise
+
+    def _goal_units(self, current_a: Sequence[float]) -> list[int]:
         if len(current_a) != len(self.config.servo_ids):
             raise ValueError(f"{len(current_a)} goal currents for {len(self.config.servo_ids)} servos")
         if not all(math.isfinite(c) for c in current_a):
             raise ValueError(f"goal currents must be finite: {list(current_a)}")
         unit = self.servo.current_unit_a
-        units = [
+        return [
             max(-lim, min(lim, dxl.a_to_current_units(c, unit)))
             for c, lim in zip(current_a, self._limit_units, strict=True)
         ]
+
+    def _rearm_if_needed(self) -> bool:
         rearm = self._watchdog_needs_rearm()
         if rearm:
             self.watchdog_rearms += 1
             _log.warning("re-arming the Dynamixel bus watchdog after a communication gap or failure")
-        await self._run("write_goal_currents", lambda: self._write_goals_blocking(units, rearm))
+        return rearm
 
     async def read_hardware_errors(self) -> dict[int, HardwareErrorStatus]:
         """Sync read of Hardware Error Status (70): id -> decoded bits."""
@@ -502,6 +566,49 @@ class DynamixelBus:
         self._sync_write_blocking("write_goal_currents", dxl.GOAL_CURRENT, units)
         if rearm:
             self._sync_write_blocking("write_goal_currents", dxl.BUS_WATCHDOG, [self._watchdog_units()] * n)
+
+    def _current_loop_blocking(
+        self,
+        period_s: float,
+        step: Callable[[ServoStates], Sequence[float]],
+        stop: threading.Event,
+        on_read_failure: Callable[[DriverError, int], None] | None,
+        max_failures: int,
+        stats: CurrentLoopStats | None,
+    ) -> CurrentLoopStats:
+        stats = stats if stats is not None else CurrentLoopStats()
+        next_s = time.monotonic()
+        failures = 0
+        while not stop.is_set():
+            next_s += period_s
+            delay_s = next_s - time.monotonic()
+            if delay_s > 0.0:
+                stop.wait(delay_s)
+            elif delay_s < -period_s:  # far behind: skip the missed periods rather than burst
+                stats.overruns += 1
+                next_s = time.monotonic()
+            stats.tick(time.monotonic())
+            try:
+                states = self._guarded("read_state", self._read_state_blocking)
+            except DriverError as exc:
+                failures += 1
+                stats.read_failures += 1
+                if failures >= max_failures:
+                    raise
+                if on_read_failure is not None:
+                    on_read_failure(exc, failures)
+                continue
+            failures = 0
+            if any(states.alert):
+                blocks, _ = self._guarded(
+                    "read_hardware_errors",
+                    lambda: self._sync_read_blocking("read_hardware_errors", dxl.HARDWARE_ERROR_STATUS.address, 1),
+                )
+                stats.hardware_error_bits = tuple(b[0] for b in blocks)
+            units = self._goal_units(step(states))
+            rearm = self._rearm_if_needed()
+            self._guarded("write_goal_currents", functools.partial(self._write_goals_blocking, units, rearm))
+        return stats
 
     def _safe_stop_blocking(self, ids: Sequence[int]) -> None:
         if self._port is None or not self._port.is_open:

@@ -1157,6 +1157,10 @@ class FlightControllerLink:
     def _update(self, **values: Any) -> None:
         self._telemetry = dataclasses.replace(self._telemetry, **values)
 
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the locked autopilot's last HEARTBEAT (inf before the first)."""
+        return self._clock() - self._last_heartbeat_s
+
     def latest(self) -> FlightControllerTelemetry:
         return self._telemetry
 

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.mission.planner_limits import nmpc_for_mission
 from companion.mission.reach import reach_problems
 from companion.mission.runner import mission_duration_bound_s
 from companion.mission.schema import Mission, load_mission, located
@@ -16,8 +17,6 @@ from companion.robot.description import load_robot_description
 from companion.yamlconfig import ConfigError
 from sitl.plant.world import WallConfig as WorldWall
 from sitl.scenario import CompanionConfig, Scenario, StartConfig
-
-PLANNER_WALL_MARGIN_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -45,16 +44,7 @@ def scenario_for_mission(mission: Mission, path: Path, seed_world: Scenario | No
         world = world.model_copy(
             update={"wall": WorldWall(enabled=True, point_m=mission.wall.point_m, normal=mission.wall.normal)}
         )
-    cap = mission.limits.max_speed_mps
-    nmpc = base.companion.nmpc.model_copy(
-        update={
-            "platform_velocity_min_mps": (-cap,) * 3,
-            "platform_velocity_max_mps": (cap,) * 3,
-            # The planner's duct-wall bound keeps a margin over E33's 0.215 m for the platform's own
-            # tracking error near the wall (measured: 2 mm inside the bound without it, S2-contact).
-            "min_duct_wall_distance_m": 0.215 + PLANNER_WALL_MARGIN_M,
-        }
-    )
+    nmpc = nmpc_for_mission(base.companion.nmpc, mission)
     companion = CompanionConfig(planner="nmpc", nmpc=nmpc, mission_file=str(path))
     start = StartConfig(position_m=(0.0, 0.0, robot.platform.landing_gear_depth_m), airborne=False)
     return base.model_copy(update={
@@ -72,11 +62,14 @@ def check_mission(path: Path) -> Mission:
     return mission
 
 
-def dry_run(mission: Mission, path: Path, seed: int = 0) -> DryRun:
+def dry_run(mission: Mission, path: Path, seed: int = 0, out_dir: Path | None = None) -> DryRun:
+    """Fly `mission` in lockstep; its run folder (metrics, recording, log) goes to `out_dir`
+    (default ./out/check-<name>)."""
     from sitl.run import run_scenario
 
     scenario = scenario_for_mission(mission, path)
-    output = run_scenario(scenario, seed, Path("out") / f"check-{mission.name}", figures=False)
+    folder = out_dir if out_dir is not None else Path("out") / f"check-{mission.name}"
+    output = run_scenario(scenario, seed, folder, figures=False)
     sim_result = output.result
     rec = sim_result.recording
     outcome = sim_result.mission_outcome or "incomplete"

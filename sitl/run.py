@@ -14,6 +14,7 @@ import numpy as np
 
 from companion.analysis.figures import write_figures
 from companion.analysis.metrics import SafetyLimits, WallGeometry, metrics_document
+from companion.analysis.mission_metrics import mission_metrics, step_windows
 from companion.flightlog.cli import LOG_FILENAME
 from companion.flightlog.schemas import RunInfo
 from companion.flightlog.writer import write_recording
@@ -59,6 +60,8 @@ def run_scenario(
         from_s=scenario.metrics_from_s,
     )
     metrics["platform"] = platform_metrics(result, scenario.metrics_from_s)
+    if step_windows(result.events):  # a mission: its steps' own metrics, comparable with a flight's
+        metrics["mission"] = mission_metrics(result.recording, result.events)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     result.recording.save(out_dir / "recording.npz")

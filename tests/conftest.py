@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import matplotlib
+import pytest
 from hypothesis import HealthCheck, settings
 
 matplotlib.use("Agg")  # figures are written to files; no screen here
@@ -15,3 +19,19 @@ settings.register_profile("ci", max_examples=1000, deadline=None, suppress_healt
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.register_profile("fuzz", max_examples=50_000, deadline=None, suppress_health_check=list(HealthCheck))
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(scope="session")
+def mission_dry_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[Path], Any]:
+    """`mission_dry_run(path)`: the lockstep dry run of a mission file (seed 0), run once per session:
+    the shipped-mission checks and the over-the-wire comparison share it."""
+    from sitl.mission_check import check_mission, dry_run
+
+    runs: dict[Path, Any] = {}
+
+    def get(path: Path) -> Any:
+        if path not in runs:
+            runs[path] = dry_run(check_mission(path), path, out_dir=tmp_path_factory.mktemp(f"check-{path.stem}"))
+        return runs[path]
+
+    return get

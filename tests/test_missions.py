@@ -6,12 +6,13 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from companion.mission.schema import ContactStep, load_mission
-from sitl.mission_check import check_mission, dry_run
+from sitl.mission_check import DryRun, check_mission
 
 REPO = Path(__file__).resolve().parents[1]
 MISSIONS = sorted((REPO / "mission_scripts").glob("*.yaml"))
@@ -38,9 +39,9 @@ def test_every_shipped_mission_is_checked() -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", MISSIONS, ids=[p.stem for p in MISSIONS])
-def test_shipped_mission_validates_and_dry_runs(path: Path) -> None:
+def test_shipped_mission_validates_and_dry_runs(path: Path, mission_dry_run: Callable[[Path], DryRun]) -> None:
     mission = check_mission(path)
-    run = dry_run(mission, path)
+    run = mission_dry_run(path)
     assert run.outcome == "done", run.events[-5:]
     if run.closest_wall_m is not None:
         assert run.closest_wall_m >= 0.215

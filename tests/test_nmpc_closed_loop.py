@@ -29,7 +29,8 @@ def robot() -> RobotDescription:
 
 @pytest.fixture(scope="module")
 def base_config(tmp_path_factory: pytest.TempPathFactory) -> NmpcConfig:
-    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen")
+    # No wall-clock deadline: a loaded machine must not change a closed-loop result.
+    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen", deadline_s=1e6)
 
 
 @pytest.mark.parametrize("preset", ["default", "paper_exact"])
@@ -37,7 +38,9 @@ def test_s1_step_arrives_without_overshoot_and_extends_the_arm(
     robot: RobotDescription, base_config: NmpcConfig, preset: str
 ) -> None:
     config = (
-        base_config if preset == "default" else NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir)
+        base_config
+        if preset == "default"
+        else NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6)
     )
     run = kinematic_s1(config, robot)
     target = run.targets_m[-1]
@@ -67,7 +70,7 @@ def test_beyond_terms_stop_the_arm_drifting_after_arrival(robot: RobotDescriptio
     damping terms hold the posture (and the end-effector pitch)."""
     x0 = start_state(robot)
     schedule = step_schedule(ee_position(robot, x0), [(STEP_M, 0.0, 0.0)], 30.0)
-    paper = NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir)
+    paper = NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6)
     wander = {}
     for name, config in (("default", base_config), ("paper", paper)):
         run = kinematic_closed_loop(NmpcPlanner(robot, config), x0, schedule, 30.0)

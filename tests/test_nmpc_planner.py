@@ -33,7 +33,9 @@ def model(robot: RobotDescription) -> RobotModel:
 
 @pytest.fixture(scope="module")
 def config(tmp_path_factory: pytest.TempPathFactory) -> NmpcConfig:
-    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen")
+    # No wall-clock deadline unless a test asks for one (deadline_s=0.0): on a busy machine a solve can
+    # take longer than 50 ms, which is not what these tests are about.
+    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen", deadline_s=1e6)
 
 
 @pytest.fixture(scope="module")

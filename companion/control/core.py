@@ -108,6 +108,27 @@ class PlanRecord:
     yield_m: float
 
 
+ARM_OVERRIDE_RATE_RADPS = 0.5
+"""Joint speed of a failsafe's arm move (rad/s): a tenth of the servos' no-load speed, so it never
+saturates and never swings the platform."""
+
+
+@dataclass(frozen=True)
+class JointRamp:
+    """Joint references moving each joint linearly from `from_rad` to `to_rad` at the override rate."""
+
+    t0_s: float
+    from_rad: np.ndarray
+    to_rad: np.ndarray
+
+    def at(self, t_s: float) -> JointReference:
+        delta = self.to_rad - self.from_rad
+        travelled = ARM_OVERRIDE_RATE_RADPS * max(0.0, t_s - self.t0_s)
+        moving = np.abs(delta) > travelled
+        q = np.where(moving, self.from_rad + np.sign(delta) * travelled, self.to_rad)
+        return JointReference(q, np.where(moving, np.sign(delta) * ARM_OVERRIDE_RATE_RADPS, 0.0), np.zeros(len(q)))
+
+
 class HolderReferences:
     """The fixed-reference holder seen as a reference source."""
 
@@ -163,6 +184,7 @@ class ControlCore:
         self.reanchors = 0
         self.target_bias_m = np.zeros(3)
         self._parked_rad: np.ndarray | None = None
+        self._arm_override: JointRamp | None = None
 
     def _period(self) -> float:
         if self.rate_planner is not None:
@@ -189,6 +211,11 @@ class ControlCore:
             return 0.0  # free flight: nothing to filter or integrate (the usual case, at 500 Hz)
         # Out of contact the admittance sees no force, so its yield relaxes back (Algorithm 1: dq = 0).
         return self.admittance.step(dt, self.normal_force_n if in_contact else 0.0)
+
+    def joint_offsets_per_m(self) -> np.ndarray:
+        """Joint offsets that move the tool one metre along the surface normal, away from it (E44's
+        direction at the last planned posture)."""
+        return self._offset_row.copy()
 
     def joint_offset_rad(self) -> np.ndarray:
         """Delta q_r (E44) for the present yield."""
@@ -329,13 +356,24 @@ class ControlCore:
     ) -> tuple[JointReference, ServoCommand]:
         """Servo currents for the joint references; before the first plan (on the ground, before a
         mission's first flying step) the arm holds where it was first measured."""
-        if self._references is None:
+        override = self._arm_override
+        if override is not None:
+            reference = override.at(t_s)
+        elif self._references is None:
             if self._parked_rad is None:
                 self._parked_rad = joints.q_rad.copy()
             reference = JointReference.hold(self._parked_rad)
         else:
             reference = self.references(t_s)[1]
         return reference, self.arm.step(reference, joints, platform)
+
+    def override_arm(self, t_s: float, from_rad: np.ndarray, to_rad: np.ndarray) -> None:
+        """Drive the joints from `from_rad` to `to_rad` at `ARM_OVERRIDE_RATE_RADPS`, whatever the planner
+        says (a failsafe's hold or stow); `release_arm` gives the arm back to the planner."""
+        self._arm_override = JointRamp(t_s, np.asarray(from_rad, float), np.asarray(to_rad, float))
+
+    def release_arm(self) -> None:
+        self._arm_override = None
 
     # --- statistics -----------------------------------------------------------------------------------
 

@@ -56,6 +56,8 @@ class FcRequest(enum.Enum):
     OFFBOARD = "offboard"
     HOLD = "hold"
     LAND = "land"
+    DISARM = "disarm"
+    """Only the failsafe supervisor asks for it, and only on the ground."""
 
 
 class RunnerState(enum.Enum):

@@ -22,6 +22,9 @@ event-loop clock in `step_s` chunks; if the simulation falls behind by more than
 (simulated time runs slower for a moment) rather than blocking the loop. Remote timestamps (vision) are
 converted as PX4 does: with the link's TIMESYNC estimate once it has converged, until then the sample is
 stamped with its arrival time.
+
+Fault injection (used by sitl.faults): `set_loss` and `set_delay` impair both links, `reboot` takes the
+MAVLink side down and brings it back with a new boot time (its docstring states what that models).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -65,6 +69,7 @@ from drivers.mavlink_frames import (
     vector_ned_to_project,
     vector_project_to_ned,
 )
+from drivers.mavlink_keys import SignatureVerifier, install_signature_verifier
 from sitl.autopilot.autopilot import CommandResult, FlightMode
 from sitl.autopilot.params import AutopilotParams
 from sitl.autopilot.position_control import TrajectorySetpoint
@@ -125,6 +130,24 @@ _ISA_SEA_LEVEL_HPA = 1013.25
 _INT32_MAX = 2**31 - 1
 
 
+class LinkSecurityConfig(StrictModel):
+    """Lock-down of one server link (PX4's MAVLink signing per link and a sender allow-list, re-expressed).
+    With it the link verifies signatures with drivers.mavlink_keys' verifier (signature before timestamp)."""
+
+    signing: SigningConfig | None = None
+    """Replaces the server-wide `signing` on this link; None: this link neither signs nor verifies."""
+    accept_keys_hex: tuple[Annotated[str, pydantic.Field(pattern=r"^[0-9a-fA-F]{64}$")], ...] = ()
+    """Further keys accepted on incoming messages (a key rotation window); only with `signing`."""
+    allowed_system_ids: tuple[Annotated[int, pydantic.Field(ge=1, le=255)], ...] | None = None
+    """Only messages from these system ids are heard (their senders become peers); None: everyone's."""
+
+    @pydantic.model_validator(mode="after")
+    def _keys_need_signing(self) -> LinkSecurityConfig:
+        if self.accept_keys_hex and self.signing is None:
+            raise ValueError("accept_keys_hex needs signing")
+        return self
+
+
 class MavlinkServerConfig(StrictModel):
     host: str = "127.0.0.1"
     gcs_local_port: Port = 18570
@@ -136,6 +159,9 @@ class MavlinkServerConfig(StrictModel):
     component_id: Annotated[int, pydantic.Field(ge=1, le=255)] = 1
     mav_type: Annotated[int, pydantic.Field(ge=0, le=255)] = mavlink2.MAV_TYPE_QUADROTOR
     signing: SigningConfig | None = None
+    gcs_security: LinkSecurityConfig | None = None
+    """None: the GCS link as before (server-wide `signing`, every sender heard)."""
+    offboard_security: LinkSecurityConfig | None = None
     step_s: Annotated[float, pydantic.Field(gt=0.0, le=0.05)] = 0.004
     """Real-time runner chunk: the plant advances in steps of this much simulated time."""
     max_catchup_s: Annotated[float, pydantic.Field(gt=0.0)] = 0.05
@@ -211,17 +237,25 @@ class ServerLink:
     codec: MavlinkCodec
     streams_hz: dict[str, float]
     clock_sync: ClockSync
+    allowed_system_ids: frozenset[int] | None = None
+    """Senders' system ids this link hears; None: all."""
+    verifier: SignatureVerifier | None = None
     peers: dict[tuple[str, int], None] = field(default_factory=dict)
     """Everyone heard on this link (insertion-ordered); PX4 replies to its senders."""
     next_due_s: dict[str, float] = field(default_factory=dict)
     transport: asyncio.DatagramTransport | None = None
+    outgoing: Callable[[bytes, tuple[str, int]], None] | None = None
+    """Where datagrams go instead of straight to the socket while faults are injected (loss, delay)."""
 
     def send(self, message: Message) -> None:
         if self.transport is None:
             return
         data = self.codec.encode(message)
         for peer in self.peers or (self.remote,):
-            self.transport.sendto(data, peer)
+            if self.outgoing is None:
+                self.transport.sendto(data, peer)
+            else:
+                self.outgoing(data, peer)
 
 
 class _ServerProtocol(asyncio.DatagramProtocol):
@@ -261,6 +295,9 @@ class MavlinkServer:
                 ("offboard", cfg.offboard_local_port, cfg.offboard_remote_port, ONBOARD_STREAMS_HZ),
             )
         }
+        for name, security in (("gcs", cfg.gcs_security), ("offboard", cfg.offboard_security)):
+            if security is not None:
+                self._secure(self.links[name], security)
         self.boot_time_s: Callable[[], float] = lambda: self.vehicle.t_s
         """The autopilot's clock (simulated seconds); the real-time runner installs its paced clock."""
         self._events_sent = 0
@@ -284,6 +321,24 @@ class MavlinkServer:
             "PARAM_SET": self._on_param_set,
             "HEARTBEAT": self._on_heartbeat,
         }
+        # Fault injection (set_loss, set_delay, reboot); inert until one of them is called.
+        self._loss_in = self._loss_out = self._delay_s = 0.0
+        self._loss_rng = np.random.default_rng(0)
+        self._in_flight: set[asyncio.TimerHandle] = set()
+        self._last_due_s = -math.inf
+        self._down_until_s: float | None = None
+        self._boot_offset_s = 0.0
+        """Simulated time of the last reboot: the wire's time since boot is boot_time_s() minus this."""
+
+    def _secure(self, link: ServerLink, security: LinkSecurityConfig) -> None:
+        cfg = self.config
+        link.codec = MavlinkCodec(cfg.system_id, cfg.component_id, security.signing)
+        if security.signing is not None:
+            keys = [bytes.fromhex(k) for k in (security.signing.key_hex, *security.accept_keys_hex)]
+            accept = security.signing.accept_unsigned
+            link.verifier = install_signature_verifier(link.codec.mav, keys, accept_unsigned=accept)
+        if security.allowed_system_ids is not None:
+            link.allowed_system_ids = frozenset(security.allowed_system_ids)
 
     # --- lifecycle -----------------------------------------------------------------------------------
 
@@ -297,6 +352,9 @@ class MavlinkServer:
             )
 
     async def close(self) -> None:
+        for handle in self._in_flight:
+            handle.cancel()
+        self._in_flight.clear()
         for link in self.links.values():
             if link.transport is not None:
                 link.transport.close()
@@ -316,13 +374,30 @@ class MavlinkServer:
         total = Counter(self.stats)
         for link in self.links.values():
             total.update(link.codec.stats)
+            if link.verifier is not None:
+                total.update({f"signing_{k}": v for k, v in link.verifier.counts.items()})
         return total
 
     # --- receiving -----------------------------------------------------------------------------------
 
     def receive(self, link: ServerLink, data: bytes, source: tuple[str, int]) -> None:
         """Entry point of every datagram that arrives on `link` from `source`."""
+        if self._loss_in > 0.0 and self._loss_rng.random() < self._loss_in:
+            self.stats["fault_dropped_in"] += 1
+            return
+        if self._delay_s > 0.0:
+            self._later(self._handle_datagram, link, data, source)
+            return
+        self._handle_datagram(link, data, source)
+
+    def _handle_datagram(self, link: ServerLink, data: bytes, source: tuple[str, int]) -> None:
+        if self._down_until_s is not None:
+            self.stats["dropped_rebooting"] += 1
+            return
         for msg in link.codec.decode(data, datagram=True):
+            if link.allowed_system_ids is not None and msg.get_srcSystem() not in link.allowed_system_ids:
+                self.stats["unlisted_system"] += 1  # not heard, not made a peer: it gets no telemetry either
+                continue
             if source not in link.peers:
                 if len(link.peers) >= 8:  # bounded: a spoofing flood cannot grow it
                     link.peers.pop(next(iter(link.peers)))
@@ -384,9 +459,9 @@ class MavlinkServer:
         if command == m.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return int(ap.return_to_launch(now))
         if command == m.MAV_CMD_REQUEST_MESSAGE:
-            return self._request_message(link, _whole(p[0]), now)
+            return self._request_message(link, _whole(p[0]), now - self._boot_offset_s)
         if command == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return self._request_message(link, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now)
+            return self._request_message(link, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now - self._boot_offset_s)
         if command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, _whole(p[0]), p[1])
         if command == m.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -525,8 +600,8 @@ class MavlinkServer:
         self._vision(link, msg.usec, *pose)
 
     def _vision(self, link: ServerLink, time_usec: int, position_ned: np.ndarray, q_ned: np.ndarray) -> None:
-        now = self.boot_time_s()
-        capture = link.clock_sync.to_local(time_usec * 1e-6, now)
+        now = self._since_boot_s()
+        capture = link.clock_sync.to_local(time_usec * 1e-6, now) + self._boot_offset_s  # on the autopilot's clock
         self.autopilot.on_vision(capture, vector_ned_to_project(position_ned), quaternion_ned_to_project(q_ned))
         self._last_vision_s = now
         self.stats["vision_received"] += 1
@@ -534,7 +609,7 @@ class MavlinkServer:
     # --- time sync, ping ----------------------------------------------------------------------------
 
     def _on_timesync(self, link: ServerLink, msg: Message, source: tuple[str, int]) -> None:
-        now = self.boot_time_s()
+        now = self._since_boot_s()
         if msg.tc1 == 0:
             link.send(link.codec.mav.timesync_encode(max(1, int(now * 1e9)), msg.ts1))
         elif msg.tc1 > 0:
@@ -601,7 +676,11 @@ class MavlinkServer:
 
     def tick(self) -> None:
         """Send whatever is due on every link (called by the runner after each advance)."""
-        now = self.boot_time_s()
+        if self._down_until_s is not None:
+            if self.boot_time_s() < self._down_until_s:
+                return  # rebooting: the MAVLink side is silent
+            self._come_back()
+        now = self._since_boot_s()
         self._update_home(now)
         self._forward_events()
         built: dict[str, Message | None] = {}
@@ -667,6 +746,101 @@ class MavlinkServer:
         for link in self.links.values():
             for seq, chunk in enumerate(chunks):
                 link.send(link.codec.mav.statustext_encode(severity, chunk, text_id, seq))
+
+    # --- fault injection (sitl.faults) --------------------------------------------------------------
+
+    def set_loss(self, p_in: float, p_out: float, rng: np.random.Generator | None = None) -> None:
+        """Drop each datagram arriving on either link with probability `p_in` and each one sent with
+        `p_out` (0, 0 ends it); draws from `rng` (a generator seeded 0 if None)."""
+        for p in (p_in, p_out):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"a drop probability must be within [0, 1], got {p}")
+        self._loss_in, self._loss_out = p_in, p_out
+        self._loss_rng = rng if rng is not None else np.random.default_rng(0)
+        self._route_outgoing()
+
+    def set_delay(self, delay_s: float) -> None:
+        """Deliver every datagram, received and sent, `delay_s` late (0 ends it; datagrams already on
+        their way still arrive). Call from the event loop the server runs on."""
+        if not math.isfinite(delay_s) or delay_s < 0.0:
+            raise ValueError(f"delay must be finite and >= 0, got {delay_s}")
+        self._delay_s = delay_s
+        self._route_outgoing()
+
+    def reboot(self, duration_s: float) -> None:
+        """The flight controller reboots: for `duration_s` (simulated) its MAVLink side sends nothing and
+        drops whatever arrives, then it comes back with a new boot time (time_boot_ms counts from the
+        reboot), a new sequence, the default streams, no peers, no time sync and no home (set again from
+        the estimate); parameters are kept, as PX4 keeps them in flash.
+
+        Modelling choice: only the MAVLink side goes down. The flight controller's own loops keep running
+        and hold the vehicle: OFFBOARD is dropped to AUTO_LOITER at once (a rebooted PX4 never comes back
+        in OFFBOARD) and, with vision lost, the estimator falls back to the simulated GNSS. A real reboot
+        in the air would stop the motors; that is not a failure the companion could act on.
+        """
+        if not math.isfinite(duration_s) or duration_s <= 0.0:
+            raise ValueError(f"reboot duration must be finite and > 0, got {duration_s}")
+        now = self.boot_time_s()
+        ap = self.autopilot
+        if ap.state.mode == FlightMode.OFFBOARD and ap.set_mode(now, FlightMode.AUTO_LOITER) != CommandResult.ACCEPTED:
+            log.warning("reboot: OFFBOARD kept (no position estimate); the offboard-loss failsafe takes over")
+        self._down_until_s = now + duration_s
+        self._boot_offset_s = now
+        self.stats["reboots"] += 1
+        log.info("t=%.3f s MAVLink: autopilot rebooting for %.3f s", now, duration_s)
+
+    @property
+    def rebooting(self) -> bool:
+        return self._down_until_s is not None
+
+    def _come_back(self) -> None:
+        self._down_until_s = None
+        for link in self.links.values():
+            link.streams_hz = dict(GCS_STREAMS_HZ if link.name == "gcs" else ONBOARD_STREAMS_HZ)
+            link.next_due_s.clear()
+            link.peers.clear()
+            link.clock_sync.reset()
+            link.codec.mav.seq = 0
+        self._target = None
+        self._home_m = None
+        self._last_vision_s = -math.inf
+        self._events_sent = len(self.autopilot.events)  # what happened while down was never sent
+        log.info("t=%.3f s MAVLink: autopilot back after reboot", self.boot_time_s())
+
+    def _since_boot_s(self) -> float:
+        """Time since the last boot, as stamped on the wire (s)."""
+        return self.boot_time_s() - self._boot_offset_s
+
+    def _route_outgoing(self) -> None:
+        impaired = self._loss_out > 0.0 or self._delay_s > 0.0
+        for link in self.links.values():
+            link.outgoing = functools.partial(self._send_impaired, link) if impaired else None
+
+    def _send_impaired(self, link: ServerLink, data: bytes, peer: tuple[str, int]) -> None:
+        if self._loss_out > 0.0 and self._loss_rng.random() < self._loss_out:
+            self.stats["fault_dropped_out"] += 1
+        elif self._delay_s > 0.0:
+            self._later(self._deliver, link, data, peer)
+        else:
+            self._deliver(link, data, peer)
+
+    @staticmethod
+    def _deliver(link: ServerLink, data: bytes, peer: tuple[str, int]) -> None:
+        if link.transport is not None:
+            link.transport.sendto(data, peer)
+
+    def _later(self, callback: Callable[[ServerLink, bytes, tuple[str, int]], None], *args: Any) -> None:
+        """Run `callback(*args)` `_delay_s` from now, after everything delayed before it (no overtaking)."""
+        loop = asyncio.get_running_loop()
+        due = max(loop.time() + self._delay_s, self._last_due_s + 1e-6)
+        self._last_due_s = due
+
+        def fire() -> None:
+            self._in_flight.discard(handle)
+            callback(*args)
+
+        handle = loop.call_at(due, fire)
+        self._in_flight.add(handle)
 
     # --- message builders (project frame -> NED at this boundary only) ------------------------------
 

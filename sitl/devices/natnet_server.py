@@ -26,6 +26,9 @@ rate, as the schedule runs on the event loop. Noise (position, m; attitude, rad 
 dropped frames come from one seeded generator. A body reported not tracked (or absent from the source)
 is streamed with params bit 0 clear and its last tracked pose frozen (a.11). A pose source that raises,
 or returns malformed states, costs that frame only: it is counted and logged once.
+
+Fault injection (used by sitl.faults): `set_dropout` (no frames), `set_extra_latency` (a latency spike,
+frames kept in order) and `set_pose_override` (a rigid-body swap: the body streams a moved pose).
 """
 
 from __future__ import annotations
@@ -98,6 +101,9 @@ _NO_OP_COMMANDS = frozenset(
     }
 )  # fmt: skip
 _MARKER_SIZE_M = 0.0127  # a common half-inch marker
+# Frames queued behind a latency spike leave at least this far apart, so timers with equal deadlines
+# cannot swap (asyncio does not order equal deadlines) (s).
+_MIN_SPACING_S = 1e-6
 
 
 def _vec3(v: np.ndarray) -> Vec3:
@@ -119,6 +125,17 @@ class BodyState:
 
 PoseSource = Callable[[], Sequence[BodyState]]
 """Returns the current true pose of each rigid body; called once per frame from the event loop."""
+
+
+@dataclass(frozen=True)
+class PoseOverride:
+    """What a swapped rigid body streams instead of its true pose (fault injection): Motive fitting the
+    asset to another object's markers. Position and attitude are the true ones moved by this offset."""
+
+    offset_m: Vec3 = (0.0, 0.0, 0.0)
+    """Added to the true position, project world frame (m)."""
+    rotation_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    """World-frame rotation applied on top of the true attitude."""
 
 
 class RigidBodyDefinition(StrictModel):
@@ -236,6 +253,10 @@ class NatNetServer:
         self._models_changed = False
         self._frame_number = 0
         self._t0 = 0.0
+        self._dropout = False
+        self._extra_latency_s = 0.0
+        self._last_due_s = -math.inf
+        self._overrides: dict[int, PoseOverride] = {}
         self._counts: dict[str, int] = dict.fromkeys(
             ("captured", "dropped", "sent", "malformed", "unrecognized", "data_port", "source_errors", "overruns"), 0
         )
@@ -321,6 +342,27 @@ class NatNetServer:
         self._definitions = tuple(definitions)
         self._models_changed = True
 
+    # --- fault injection (sitl.faults) ---------------------------------------------------------------
+
+    def set_dropout(self, dropout: bool) -> None:
+        """Drop every captured frame (counted in `frames_dropped`, frame numbers keep counting) until
+        called with False: the stream goes quiet as when the network or Motive's output stalls."""
+        self._dropout = dropout
+
+    def set_extra_latency(self, latency_s: float) -> None:
+        """Transmit frames `latency_s` later than the configured latency (0 restores it). Frames never
+        overtake each other: when the latency falls, the queued frames go out together."""
+        if not math.isfinite(latency_s) or latency_s < 0.0:
+            raise ValueError(f"extra latency must be finite and >= 0, got {latency_s}")
+        self._extra_latency_s = latency_s
+
+    def set_pose_override(self, body_id: int, override: PoseOverride | None) -> None:
+        """Stream body `body_id` moved by `override` while it is tracked (a rigid-body swap); None ends it."""
+        if override is None:
+            self._overrides.pop(body_id, None)
+        else:
+            self._overrides[body_id] = override
+
     # --- streaming ---------------------------------------------------------------------------------------------
 
     def _ticks(self, t_s: float) -> int:
@@ -350,6 +392,9 @@ class NatNetServer:
         self._frame_number += 1
         self._counts["captured"] += 1
         states = {s.body_id: s for s in self._source()}
+        for body_id, override in self._overrides.items():
+            if body_id in states:
+                states[body_id] = _overridden(states[body_id], override)
         bodies, marker_sets, labeled = [], [], []
         for definition in self._definitions:
             body, markers = self._body(definition, states.get(definition.body_id))
@@ -363,10 +408,16 @@ class NatNetServer:
             timestamp_s=t - self._t0, mid_exposure_ticks=self._ticks(t),
             data_received_ticks=self._ticks(t + 0.5 * self.config.latency_s), params=params,
         )  # fmt: skip
-        if self.config.frame_drop_probability > 0.0 and self._rng.random() < self.config.frame_drop_probability:
+        if self._dropout or (
+            self.config.frame_drop_probability > 0.0 and self._rng.random() < self.config.frame_drop_probability
+        ):
             self._counts["dropped"] += 1
             return
-        self._pending.append(asyncio.get_running_loop().call_later(self.config.latency_s, self._transmit, frame))
+        loop = asyncio.get_running_loop()
+        # In order even when the latency changes: `_transmit` takes the timers first in, first out.
+        due = max(loop.time() + self.config.latency_s + self._extra_latency_s, self._last_due_s + _MIN_SPACING_S)
+        self._last_due_s = due
+        self._pending.append(loop.call_at(due, self._transmit, frame))
 
     def _body(
         self, definition: RigidBodyDefinition, state: BodyState | None
@@ -504,6 +555,14 @@ class NatNetServer:
             )
             descriptions.append(RigidBodyDescription(d.name, d.body_id, -1, (0.0, 0.0, 0.0), markers))
         return ModelDefinitions(tuple(descriptions))
+
+
+def _overridden(state: BodyState, override: PoseOverride) -> BodyState:
+    if not state.tracking_valid:
+        return state  # an untracked body streams its frozen pose, whoever it was swapped with
+    position = np.asarray(state.position_m, float) + np.asarray(override.offset_m, float)
+    quaternion = quat_multiply(np.asarray(override.rotation_wxyz, float), np.asarray(state.quaternion_wxyz, float))
+    return BodyState(state.body_id, position, quaternion, True)
 
 
 async def serve_natnet(

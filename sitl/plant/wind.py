@@ -75,7 +75,19 @@ class WindField:
         self._v = _DrydenLateral(tau, dt_s)
         self._w = _DrydenLateral(tau, dt_s)
         self._turbulence = np.zeros(3)
+        self._extra: np.ndarray | None = None
         self.t_s = 0.0
+
+    def set_extra_wind(self, velocity_mps: np.ndarray | None) -> None:
+        """Fault injection (a gust): add this wind velocity, world frame (m/s), from the next step on;
+        None removes it."""
+        if velocity_mps is None:
+            self._extra = None
+            return
+        extra = np.asarray(velocity_mps, dtype=float).reshape(3)
+        if not np.all(np.isfinite(extra)):
+            raise ValueError(f"extra wind must be finite, got {extra}")
+        self._extra = extra.copy()
 
     def gust_mps(self, t_s: float) -> float:
         """1-cos gust speed along the longitudinal axis at time t (m/s)."""
@@ -95,4 +107,5 @@ class WindField:
             n = self.rng.standard_normal(3)
             self._turbulence = sigma * np.array([self._u.step(n[0]), self._v.step(n[1]), self._w.step(n[2])])
         local = self._turbulence + np.array([self.gust_mps(self.t_s), 0.0, 0.0])
-        return self.mean + self.axes @ local
+        wind = self.mean + self.axes @ local
+        return wind if self._extra is None else wind + self._extra

@@ -1,0 +1,25 @@
+"""What a mission changes in the NMPC: its speed cap as the platform's velocity bound, and a margin on
+the duct-wall bound. One function, used by the runtime that flies a mission and by the lockstep dry-run
+that checks it, so both plan under the same limits."""
+
+from __future__ import annotations
+
+from companion.control.nmpc.config import NmpcConfig
+from companion.mission.schema import Mission
+
+PLANNER_WALL_MARGIN_M = 0.01
+"""The planner's duct-wall bound keeps this margin over E33's 0.215 m for the platform's own tracking
+error near the wall (measured: 2 mm inside the bound without it, S2-contact)."""
+SAFETY_DUCT_WALL_DISTANCE_M = 0.215
+"""d_safe of model-spec E33."""
+
+
+def nmpc_for_mission(nmpc: NmpcConfig, mission: Mission) -> NmpcConfig:
+    cap = mission.limits.max_speed_mps
+    return nmpc.model_copy(
+        update={
+            "platform_velocity_min_mps": (-cap,) * 3,
+            "platform_velocity_max_mps": (cap,) * 3,
+            "min_duct_wall_distance_m": SAFETY_DUCT_WALL_DISTANCE_M + PLANNER_WALL_MARGIN_M,
+        }
+    )

@@ -1,0 +1,494 @@
+"""Fault injection in the SITL world: a schedule of faults in simulated time, and the injector that
+applies them through the emulators' fault hooks.
+
+A schedule is a YAML file (`kind: fault_schedule`, `schema_version: 1`; shipped examples in
+`sitl/faults/`), a list of faults, each starting at `at_s` (simulated seconds since the world started)
+and lasting `duration_s` (omitted: to the end of the run):
+
+  kind               what the world does                                    hook
+  mocap_dropout      NatNet streams no frames                               NatNetServer.set_dropout
+  mocap_latency      frames leave `latency_s` later (kept in order)         NatNetServer.set_extra_latency
+  rigid_body_swap    the body streams a pose moved by offset_m / yaw_deg    NatNetServer.set_pose_override
+  mavlink_loss       datagrams dropped with p_in / p_out (both links)       MavlinkServer.set_loss
+  mavlink_delay      every datagram delivered `delay_s` late, both ways     MavlinkServer.set_delay
+  autopilot_reboot   MAVLink silent for duration_s, then a new boot         MavlinkServer.reboot
+  servo_overload     Overload bit in Hardware Error Status, torque off      ServoBusEmulator.inject_hardware_error
+  servo_silence      one servo (or the whole bus) stops answering           ServoBusEmulator.set_silent
+  can_silence        the force sensor board stops answering                 NetCanEmulator.set_silent
+  force_spike        force_n (and torque_nm) added for `samples` answers    NetCanEmulator.inject_spike
+  wind_gust          velocity_mps added to the wind                         WindField.set_extra_wind
+  wall_stiffness     the wall's stiffness becomes stiffness_n_per_m         the plant's WallConfig
+  nmpc_failure       nothing in the world: the companion reads the same schedule (`companion_faults()`)
+
+servo_overload and force_spike are instantaneous (no duration): the XM430 keeps an overload latched,
+torque off, until the host sends REBOOT, and a spike lasts its samples. autopilot_reboot needs its
+duration; what a reboot models (only the MAVLink side goes down, the flight controller keeps holding)
+is stated in `MavlinkServer.reboot`. Killing the companion with SIGKILL is not a world fault: the test
+harness kills that process itself.
+
+`FaultInjector(world, schedule)` is ticked with the simulated time once per physics iteration (by
+`SitlWorld`); it starts and ends each fault when its time has come, in time order (at equal times ends
+before starts, then schedule order), each exactly once, and logs every transition.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Protocol, TypeVar
+
+import numpy as np
+import pydantic
+
+from companion.errors import CompanionError
+from companion.geometry import quat_from_rotation_vector
+from companion.yamlconfig import ConfigError, StrictModel, read_yaml, validation_problems
+from drivers import dynamixel_protocol as dxl
+from sitl.autopilot.mavlink_server import MavlinkServer
+from sitl.devices.natnet_server import NatNetServer, PoseOverride
+from sitl.devices.netcan import NetCanEmulator
+from sitl.devices.servo_bus import ServoBusEmulator
+from sitl.plant.world import WallConfig, WorldConfig
+from sitl.vehicle import SimulatedVehicle
+
+log = logging.getLogger(__name__)
+
+Positive = Annotated[float, pydantic.Field(gt=0.0, allow_inf_nan=False)]
+NonNegative = Annotated[float, pydantic.Field(ge=0.0, allow_inf_nan=False)]
+Probability = Annotated[float, pydantic.Field(ge=0.0, le=1.0)]
+Finite = Annotated[float, pydantic.Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+ServoId = Annotated[int, pydantic.Field(ge=0, le=dxl.MAX_ID)]
+_T = TypeVar("_T")
+
+
+class FaultError(CompanionError, RuntimeError):
+    """A fault cannot be applied to this world (an emulator it needs is missing)."""
+
+
+# --- the schedule ------------------------------------------------------------------------------------
+
+
+class _Fault(StrictModel):
+    kind: str
+    """The tag (each kind narrows it to its own literal)."""
+    at_s: NonNegative
+    """Start, simulated time since the world started (s)."""
+    duration_s: Positive | None = None
+    """How long the fault lasts (simulated s); None: to the end of the run."""
+
+    @property
+    def end_s(self) -> float | None:
+        return None if self.duration_s is None else self.at_s + self.duration_s
+
+    def channel(self) -> tuple[Any, ...]:
+        """What the fault acts on: two faults on one channel must not overlap in time."""
+        return (self.kind,)
+
+
+class _InstantFault(_Fault):
+    """A fault that happens at `at_s` and has no end the injector could apply."""
+
+    duration_s: None = None
+
+    @pydantic.field_validator("duration_s", mode="before")
+    @classmethod
+    def _no_duration(cls, value: object) -> None:
+        if value is not None:
+            raise ValueError("an instantaneous fault has no duration_s (see the sitl.faults docstring)")
+        return None
+
+
+class MocapDropout(_Fault):
+    kind: Literal["mocap_dropout"]
+
+
+class MocapLatency(_Fault):
+    kind: Literal["mocap_latency"]
+    latency_s: Positive
+    """Added to the mocap's configured latency (s)."""
+
+
+class RigidBodySwap(_Fault):
+    kind: Literal["rigid_body_swap"]
+    body_id: int = 1
+    """Streaming id of the swapped body (the world streams the robot as 1)."""
+    offset_m: Vec3 = (0.0, 0.0, 0.0)
+    """Where the other body is, relative to the true one, world frame (m)."""
+    yaw_deg: Finite = 0.0
+    """Its heading relative to the true one, about world z (deg)."""
+
+    @pydantic.model_validator(mode="after")
+    def _moves(self) -> RigidBodySwap:
+        if not any(self.offset_m) and self.yaw_deg == 0.0:
+            raise ValueError("a rigid_body_swap needs a non-zero offset_m or yaw_deg")
+        return self
+
+    def channel(self) -> tuple[Any, ...]:
+        return (self.kind, self.body_id)
+
+
+class MavlinkLoss(_Fault):
+    kind: Literal["mavlink_loss"]
+    p_in: Probability = 0.0
+    """Probability that a datagram to the flight controller is lost."""
+    p_out: Probability = 0.0
+    """Probability that a datagram from the flight controller is lost."""
+    seed: int = 0
+
+    @pydantic.model_validator(mode="after")
+    def _loses(self) -> MavlinkLoss:
+        if self.p_in == 0.0 and self.p_out == 0.0:
+            raise ValueError("a mavlink_loss needs p_in or p_out above 0")
+        return self
+
+
+class MavlinkDelay(_Fault):
+    kind: Literal["mavlink_delay"]
+    delay_s: Positive
+    """Added to every datagram, in each direction (s): the round trip grows by twice this."""
+
+
+class AutopilotReboot(_Fault):
+    kind: Literal["autopilot_reboot"]
+    duration_s: Positive
+    """How long the MAVLink side is silent (simulated s)."""
+
+
+class ServoOverload(_InstantFault):
+    kind: Literal["servo_overload"]
+    servo_id: ServoId
+
+
+class ServoSilence(_Fault):
+    kind: Literal["servo_silence"]
+    servo_id: ServoId | None = None
+    """None: the whole bus (cable pulled)."""
+
+    def channel(self) -> tuple[Any, ...]:
+        return (self.kind, self.servo_id)
+
+
+class CanSilence(_Fault):
+    kind: Literal["can_silence"]
+
+
+class ForceSpike(_InstantFault):
+    kind: Literal["force_spike"]
+    force_n: Vec3
+    """Added to the measured force, sensor frame (N)."""
+    torque_nm: Vec3 = (0.0, 0.0, 0.0)
+    """Added to the measured torque, sensor frame (N m)."""
+    samples: Annotated[int, pydantic.Field(ge=1)] = 1
+    """Number of strain-gauge answers that carry it."""
+
+
+class WindGust(_Fault):
+    kind: Literal["wind_gust"]
+    velocity_mps: Vec3
+    """Added to the wind, world frame (m/s)."""
+
+
+class WallStiffness(_Fault):
+    kind: Literal["wall_stiffness"]
+    stiffness_n_per_m: Positive
+    """The wall's stiffness while the fault lasts (N/m); restored at its end."""
+
+
+class NmpcFailure(_Fault):
+    kind: Literal["nmpc_failure"]
+
+
+Fault = Annotated[
+    MocapDropout | MocapLatency | RigidBodySwap | MavlinkLoss | MavlinkDelay | AutopilotReboot | ServoOverload
+    | ServoSilence | CanSilence | ForceSpike | WindGust | WallStiffness | NmpcFailure,
+    pydantic.Field(discriminator="kind"),
+]  # fmt: skip
+FAULT_MODELS: tuple[type[_Fault], ...] = typing.get_args(typing.get_args(Fault)[0])
+FAULT_KINDS: tuple[str, ...] = tuple(typing.get_args(m.model_fields["kind"].annotation)[0] for m in FAULT_MODELS)
+COMPANION_KINDS = frozenset({"nmpc_failure"})
+"""Kinds the world only records: the companion applies them itself (it may not import sitl, so it reads
+them from the same file, or from its configuration)."""
+
+
+class FaultSchedule(StrictModel):
+    kind: Literal["fault_schedule"]
+    schema_version: Literal[1]
+    name: str = ""
+    description: str = ""
+    faults: list[Fault] = pydantic.Field(default_factory=list)
+
+    @pydantic.field_validator("faults")
+    @classmethod
+    def _no_overlap(cls, faults: list[Fault]) -> list[Fault]:
+        """Two faults on one target would undo each other's hooks; back to back is fine."""
+        for i, a in enumerate(faults):
+            for j in range(i + 1, len(faults)):
+                b = faults[j]
+                if a.channel() != b.channel() or isinstance(a, _InstantFault):
+                    continue
+                a_end = math.inf if a.end_s is None else a.end_s
+                b_end = math.inf if b.end_s is None else b.end_s
+                if a.at_s < b_end and b.at_s < a_end:
+                    raise ValueError(f"faults {i} and {j} ({a.kind}) overlap in time on the same target")
+        return faults
+
+    def companion_faults(self) -> tuple[NmpcFailure, ...]:
+        """The entries the companion applies itself (kinds in COMPANION_KINDS; the world only records them)."""
+        return tuple(f for f in self.faults if isinstance(f, NmpcFailure))
+
+
+def _yaml_locations(exc: pydantic.ValidationError) -> pydantic.ValidationError:
+    """The same errors located by YAML path: pydantic puts the union's tag after the list index
+    (`faults.2.mocap_latency.latency_s`), which is not a key of the file; a bad tag points at `kind`."""
+    details: list[Any] = []
+    for error in exc.errors(include_url=False):
+        loc = tuple(error["loc"])
+        if len(loc) >= 3 and loc[0] == "faults" and isinstance(loc[1], int) and loc[2] in FAULT_KINDS:
+            loc = loc[:2] + loc[3:]
+        elif error["type"] == "union_tag_invalid":
+            loc = (*loc, "kind")
+        details.append({"type": error["type"], "loc": loc, "input": error["input"], "ctx": error.get("ctx", {})})
+    return pydantic.ValidationError.from_exception_data(exc.title, details)
+
+
+SHIPPED_DIR = Path(__file__).with_name("faults")
+"""Example schedules, named by their file stem (`sitl up --faults mocap-dropout`)."""
+
+
+def shipped_fault_schedules() -> list[str]:
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.yaml"))
+
+
+def load_fault_schedule(name_or_path: Path | str, text: str | None = None) -> FaultSchedule:
+    """A shipped schedule by name, or a schedule file by path (or `text`, reported as that path); mistakes
+    come back as one ConfigError of `file:line: field: message` lines."""
+    path = Path(name_or_path)
+    if text is None and path.suffix not in (".yaml", ".yml") and not path.exists():
+        if str(name_or_path) not in shipped_fault_schedules():
+            known = ", ".join(shipped_fault_schedules())
+            raise ConfigError(path, [f"{name_or_path}: no such fault schedule (shipped: {known}; or a YAML path)"])
+        path = SHIPPED_DIR / f"{name_or_path}.yaml"
+    data, index = read_yaml(path, text)
+    if not isinstance(data, dict):
+        raise ConfigError(path, [f"{path}:1: expected a mapping of fields at the top level"])
+    try:
+        return FaultSchedule.model_validate(data)
+    except pydantic.ValidationError as exc:
+        raise ConfigError(path, validation_problems(path, _yaml_locations(exc), index)) from None
+
+
+# --- the injector ------------------------------------------------------------------------------------
+
+
+class FaultTarget(Protocol):
+    """What the injector needs of the world (`sitl.world.SitlWorld`, started)."""
+
+    vehicle: SimulatedVehicle
+    natnet: NatNetServer | None
+    mavlink: MavlinkServer | None
+    servo_bus: ServoBusEmulator | None
+    can_board: NetCanEmulator | None
+
+
+FaultEvent = Literal["start", "end", "error"]
+
+
+@dataclass(frozen=True)
+class FaultLogEntry:
+    t_s: float
+    """Simulated time at which the injector applied it (s)."""
+    event: FaultEvent
+    """start, end, or error: the hook raised (logged with its traceback) and the world kept running."""
+    kind: str
+    index: int
+    """Position of the fault in the schedule."""
+
+
+@dataclass(frozen=True)
+class _Event:
+    t_s: float
+    order: int
+    """0 for an end, 1 for a start: at equal times a fault ends before the next one starts."""
+    index: int
+    event: Literal["start", "end"]
+
+
+Undo = Callable[[], None]
+
+
+class FaultInjector:
+    """Applies a schedule to a started world: `tick(t_s)` once per physics iteration, in simulated time.
+    Raises FaultError at once if a fault needs an emulator (or a servo) the world does not have."""
+
+    def __init__(self, world: FaultTarget, schedule: FaultSchedule) -> None:
+        self.world = world
+        self.schedule = schedule
+        self.log: list[FaultLogEntry] = []
+        """Every start, end (and failed hook) applied so far, in order."""
+        self._undo: dict[int, Undo] = {}
+        events = []
+        for i, fault in enumerate(schedule.faults):
+            _check_target(world, fault)
+            events.append(_Event(fault.at_s, 1, i, "start"))
+            if fault.end_s is not None:
+                events.append(_Event(fault.end_s, 0, i, "end"))
+        self._events = sorted(events, key=lambda e: (e.t_s, e.order, e.index))
+        self._next = 0
+
+    def tick(self, t_s: float) -> None:
+        """Apply, in order, every start and end due at or before `t_s` not applied yet (a repeated or
+        earlier `t_s` does nothing)."""
+        while self._next < len(self._events) and self._events[self._next].t_s <= t_s:
+            event = self._events[self._next]
+            self._next += 1
+            fault = self.schedule.faults[event.index]
+            try:
+                if event.event == "start":
+                    undo = _START[type(fault)](fault, self.world)
+                    if undo is not None:
+                        self._undo[event.index] = undo
+                else:
+                    undo = self._undo.pop(event.index, None)
+                    if undo is not None:
+                        undo()
+            except Exception:  # a failing hook must not stop the physics loop that ticks us
+                log.exception("t=%.3f s fault %d %s: %s failed", t_s, event.index, fault.kind, event.event)
+                self.log.append(FaultLogEntry(t_s, "error", fault.kind, event.index))
+                continue
+            self.log.append(FaultLogEntry(t_s, event.event, fault.kind, event.index))
+            log.info("t=%.3f s fault %d %s: %s", t_s, event.index, fault.kind, event.event)
+
+    def active(self) -> tuple[Fault, ...]:
+        """Faults started and not ended, in schedule order; instantaneous ones are never active."""
+        return tuple(self.schedule.faults[i] for i in sorted(self._undo))
+
+    @property
+    def done(self) -> bool:
+        """Every start and end of the schedule has been applied."""
+        return self._next == len(self._events)
+
+
+# --- the hooks: each applies its fault and returns how to undo it (None: nothing to undo) -------------
+
+
+_NEEDS: dict[type[_Fault], str] = {
+    MocapDropout: "natnet", MocapLatency: "natnet", RigidBodySwap: "natnet",
+    MavlinkLoss: "mavlink", MavlinkDelay: "mavlink", AutopilotReboot: "mavlink",
+    ServoOverload: "servo_bus", ServoSilence: "servo_bus", CanSilence: "can_board", ForceSpike: "can_board",
+}  # fmt: skip
+
+
+def _check_target(world: FaultTarget, fault: Fault) -> None:
+    needs = _NEEDS.get(type(fault))
+    if needs is not None and getattr(world, needs, None) is None:
+        raise FaultError(f"fault {fault.kind} at {fault.at_s} s needs the world's {needs}, which is not running")
+    if isinstance(fault, ServoOverload | ServoSilence) and fault.servo_id is not None:
+        try:
+            _need(world.servo_bus).read_register(fault.servo_id, dxl.ID)
+        except KeyError:
+            raise FaultError(f"fault {fault.kind} at {fault.at_s} s: no servo {fault.servo_id} on the bus") from None
+    if isinstance(fault, WallStiffness) and not world.vehicle.plant.world.wall.enabled:
+        log.warning("fault wall_stiffness at %.3f s: this world has no wall, it changes nothing", fault.at_s)
+
+
+def _need(device: _T | None) -> _T:
+    if device is None:
+        raise FaultError("the emulator this fault needs is not running")
+    return device
+
+
+def _mocap_dropout(fault: MocapDropout, world: FaultTarget) -> Undo:
+    natnet = _need(world.natnet)
+    natnet.set_dropout(True)
+    return lambda: natnet.set_dropout(False)
+
+
+def _mocap_latency(fault: MocapLatency, world: FaultTarget) -> Undo:
+    natnet = _need(world.natnet)
+    natnet.set_extra_latency(fault.latency_s)
+    return lambda: natnet.set_extra_latency(0.0)
+
+
+def _rigid_body_swap(fault: RigidBodySwap, world: FaultTarget) -> Undo:
+    natnet = _need(world.natnet)
+    w, x, y, z = quat_from_rotation_vector(np.array([0.0, 0.0, math.radians(fault.yaw_deg)])).tolist()
+    natnet.set_pose_override(fault.body_id, PoseOverride(fault.offset_m, (w, x, y, z)))
+    return lambda: natnet.set_pose_override(fault.body_id, None)
+
+
+def _mavlink_loss(fault: MavlinkLoss, world: FaultTarget) -> Undo:
+    mavlink = _need(world.mavlink)
+    mavlink.set_loss(fault.p_in, fault.p_out, np.random.default_rng(fault.seed))
+    return lambda: mavlink.set_loss(0.0, 0.0)
+
+
+def _mavlink_delay(fault: MavlinkDelay, world: FaultTarget) -> Undo:
+    mavlink = _need(world.mavlink)
+    mavlink.set_delay(fault.delay_s)
+    return lambda: mavlink.set_delay(0.0)
+
+
+def _autopilot_reboot(fault: AutopilotReboot, world: FaultTarget) -> Undo:
+    _need(world.mavlink).reboot(fault.duration_s)
+    return lambda: None  # the server comes back by itself at the same simulated time
+
+
+def _servo_overload(fault: ServoOverload, world: FaultTarget) -> None:
+    _need(world.servo_bus).inject_hardware_error(fault.servo_id, dxl.HW_OVERLOAD)  # torque off: in Shutdown (63)
+
+
+def _servo_silence(fault: ServoSilence, world: FaultTarget) -> Undo:
+    bus = _need(world.servo_bus)
+    bus.set_silent(True, fault.servo_id)
+    return lambda: bus.set_silent(False, fault.servo_id)
+
+
+def _can_silence(fault: CanSilence, world: FaultTarget) -> Undo:
+    board = _need(world.can_board)
+    board.set_silent(True)
+    return lambda: board.set_silent(False)
+
+
+def _force_spike(fault: ForceSpike, world: FaultTarget) -> None:
+    _need(world.can_board).inject_spike(fault.force_n, fault.torque_nm, fault.samples)
+
+
+def _wind_gust(fault: WindGust, world: FaultTarget) -> Undo:
+    wind = world.vehicle.plant.wind
+    wind.set_extra_wind(np.asarray(fault.velocity_mps, dtype=float))
+    return lambda: wind.set_extra_wind(None)
+
+
+def with_wall_stiffness(config: WorldConfig, stiffness_n_per_m: float) -> WorldConfig:
+    """The same world with another wall stiffness (validated like the scenario file)."""
+    wall = WallConfig.model_validate({**config.wall.model_dump(), "stiffness_n_per_m": stiffness_n_per_m})
+    return config.model_copy(update={"wall": wall})
+
+
+def _wall_stiffness(fault: WallStiffness, world: FaultTarget) -> Undo:
+    # The plant reads its WallConfig at every contact step: replacing it changes the contact law at once.
+    plant = world.vehicle.plant
+    before = plant.world.wall.stiffness_n_per_m
+    plant.world = with_wall_stiffness(plant.world, fault.stiffness_n_per_m)
+
+    def restore() -> None:
+        plant.world = with_wall_stiffness(plant.world, before)
+
+    return restore
+
+
+def _nmpc_failure(fault: NmpcFailure, world: FaultTarget) -> Undo:
+    return lambda: None  # recorded only: the companion fails its own NMPC from the same schedule
+
+
+_START: dict[type[_Fault], Callable[[Any, FaultTarget], Undo | None]] = {
+    MocapDropout: _mocap_dropout, MocapLatency: _mocap_latency, RigidBodySwap: _rigid_body_swap,
+    MavlinkLoss: _mavlink_loss, MavlinkDelay: _mavlink_delay, AutopilotReboot: _autopilot_reboot,
+    ServoOverload: _servo_overload, ServoSilence: _servo_silence, CanSilence: _can_silence,
+    ForceSpike: _force_spike, WindGust: _wind_gust, WallStiffness: _wall_stiffness, NmpcFailure: _nmpc_failure,
+}  # fmt: skip
