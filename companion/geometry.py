@@ -132,3 +132,16 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ax, ay, az = a.tolist()
     bx, by, bz = b.tolist()
     return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+
+def unit_vector3(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    """`value` scaled to unit length; ValueError if it is zero or not finite. Scaled by its largest
+    component first, so components near the float range do not overflow the norm."""
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"a direction must be finite, got {value}")
+    scale = max(abs(v) for v in value)
+    if scale < 1e-9:
+        raise ValueError("a direction must not be zero")
+    x, y, z = (v / scale for v in value)
+    norm = math.sqrt(x * x + y * y + z * z)
+    return (x / norm, y / norm, z / norm)

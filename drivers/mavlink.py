@@ -286,10 +286,13 @@ class UdpTransport:
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
-        local = (self.endpoint.host, self.endpoint.port) if self.endpoint.kind == "udpin" else ("0.0.0.0", 0)
-        self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _UdpProtocol(self._received, self._stats), local_addr=local
-        )
+        protocol = lambda: _UdpProtocol(self._received, self._stats)  # noqa: E731
+        if self.endpoint.kind == "udpin":
+            local = (self.endpoint.host, self.endpoint.port)
+            self._transport, _ = await loop.create_datagram_endpoint(protocol, local_addr=local)
+        else:  # connected: bound on the peer's interface only, and the kernel drops other senders
+            remote = (self.endpoint.host, self.endpoint.port)
+            self._transport, _ = await loop.create_datagram_endpoint(protocol, remote_addr=remote)
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -310,7 +313,10 @@ class UdpTransport:
     def send(self, data: bytes) -> bool:
         if self._transport is None or self.peer is None:
             return False
-        self._transport.sendto(data, self.peer)
+        if self.endpoint.kind == "udpout":
+            self._transport.sendto(data)  # the connected peer
+        else:
+            self._transport.sendto(data, self.peer)
         return True
 
     async def close(self) -> None:

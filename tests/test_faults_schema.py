@@ -141,7 +141,7 @@ def test_an_empty_schedule_is_valid() -> None:
                 at_s: 1.0
                 duration_s: 1.0
             """,
-            f"{PATH}:7: faults.0.duration_s: Value error, an instantaneous fault has no duration_s",
+            f"{PATH}:7: faults.0.duration_s: an instantaneous fault has no duration_s",
         ),
         (
             """\
@@ -162,14 +162,14 @@ def test_an_empty_schedule_is_valid() -> None:
             faults:
               - {kind: mavlink_loss, at_s: 1.0}
             """,
-            f"{PATH}:4: faults.0: Value error, a mavlink_loss needs p_in or p_out above 0",
+            f"{PATH}:4: faults.0: a mavlink_loss needs p_in or p_out above 0",
         ),
         (
             """\
             faults:
               - {kind: rigid_body_swap, at_s: 1.0}
             """,
-            f"{PATH}:4: faults.0: Value error, a rigid_body_swap needs a non-zero offset_m or yaw_deg",
+            f"{PATH}:4: faults.0: a rigid_body_swap needs a non-zero offset_m or yaw_deg",
         ),
         (
             """\
@@ -192,7 +192,7 @@ def test_an_empty_schedule_is_valid() -> None:
               - {kind: mocap_dropout, at_s: 1.0, duration_s: 2.0}
               - {kind: mocap_dropout, at_s: 2.5, duration_s: 1.0}
             """,
-            f"{PATH}:4: faults: Value error, faults 0 and 1 (mocap_dropout) overlap in time on the same target",
+            f"{PATH}:4: faults: faults 0 and 1 (mocap_dropout) overlap in time on the same target",
         ),
         (  # a fault without duration lasts to the end: anything after it on the same target overlaps
             """\
@@ -200,7 +200,7 @@ def test_an_empty_schedule_is_valid() -> None:
               - {kind: wall_stiffness, at_s: 1.0, stiffness_n_per_m: 100}
               - {kind: wall_stiffness, at_s: 9.0, stiffness_n_per_m: 200}
             """,
-            f"{PATH}:3: faults: Value error, faults 0 and 1 (wall_stiffness) overlap",
+            f"{PATH}:3: faults: faults 0 and 1 (wall_stiffness) overlap",
         ),
         (
             """\
@@ -208,7 +208,7 @@ def test_an_empty_schedule_is_valid() -> None:
               - {kind: servo_silence, at_s: 1.0, duration_s: 2.0, servo_id: 2}
               - {kind: servo_silence, at_s: 2.0, duration_s: 2.0, servo_id: 2}
             """,
-            f"{PATH}:3: faults: Value error, faults 0 and 1 (servo_silence) overlap",
+            f"{PATH}:3: faults: faults 0 and 1 (servo_silence) overlap",
         ),
     ],
 )

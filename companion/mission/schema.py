@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal
 
 import pydantic
 
+from companion.geometry import unit_vector3
 from companion.yamlconfig import ConfigError, FieldPath, StrictModel, line_of, read_yaml, validate_model
 
 Positive = Annotated[float, pydantic.Field(gt=0.0)]
@@ -53,6 +54,12 @@ class WallConfig(StrictModel):
 
     point_m: Vec3
     normal: Vec3 = (-1.0, 0.0, 0.0)
+    """Scaled to unit length when read."""
+
+    @pydantic.field_validator("normal")
+    @classmethod
+    def _unit_normal(cls, value: Vec3) -> Vec3:
+        return unit_vector3(value)
 
 
 class TakeoffParams(StrictModel):
@@ -189,21 +196,24 @@ class LandStep(StrictModel):
     land: LandParams = LandParams()
 
 
-STEP_KINDS = (
-    "takeoff",
-    "goto_ee",
-    "goto_platform",
-    "hold",
-    "follow",
-    "approach_wall",
-    "contact",
-    "retract",
-    "return_home",
-    "land",
-)
+STEP_MODELS: dict[str, type[StrictModel]] = {
+    "takeoff": TakeoffStep,
+    "goto_ee": GotoEeStep,
+    "goto_platform": GotoPlatformStep,
+    "hold": HoldStep,
+    "follow": FollowStep,
+    "approach_wall": ApproachWallStep,
+    "contact": ContactStep,
+    "retract": RetractStep,
+    "return_home": ReturnHomeStep,
+    "land": LandStep,
+}
+STEP_KINDS = tuple(STEP_MODELS)
 
 
 def _step_kind(value: Any) -> str | None:
+    if isinstance(value, str):
+        return "<bare>"
     if isinstance(value, dict) and len(value) == 1:
         key = next(iter(value))
         return key if key in STEP_KINDS else None
@@ -212,13 +222,20 @@ def _step_kind(value: Any) -> str | None:
     return None
 
 
-def _bare_step(value: Any) -> Any:
-    """A bare `- land` takes the step's defaults."""
-    return {value: {}} if isinstance(value, str) else value
+def _bare_step(kind: str) -> Any:
+    """A bare `- land` is the step with its defaults."""
+    model = STEP_MODELS.get(kind)
+    if model is None:
+        raise ValueError("a step is one key of: " + ", ".join(STEP_KINDS))
+    try:
+        return model.model_validate({kind: {}})
+    except pydantic.ValidationError:
+        raise ValueError(f"`{kind}` needs parameters: write it as `{kind}: {{...}}`") from None
 
 
 Step = Annotated[
-    Annotated[TakeoffStep, pydantic.Tag("takeoff")]
+    Annotated[str, pydantic.AfterValidator(_bare_step), pydantic.Tag("<bare>")]
+    | Annotated[TakeoffStep, pydantic.Tag("takeoff")]
     | Annotated[GotoEeStep, pydantic.Tag("goto_ee")]
     | Annotated[GotoPlatformStep, pydantic.Tag("goto_platform")]
     | Annotated[HoldStep, pydantic.Tag("hold")]
@@ -244,11 +261,6 @@ class Mission(StrictModel):
     limits: LimitsConfig = LimitsConfig()
     wall: WallConfig | None = None
     steps: Annotated[list[Step], pydantic.Field(min_length=1)]
-
-    @pydantic.field_validator("steps", mode="before")
-    @classmethod
-    def _bare_steps(cls, value: Any) -> Any:
-        return [_bare_step(v) for v in value] if isinstance(value, list) else value
 
 
 def mission_problems(mission: Mission) -> list[tuple[FieldPath, str]]:

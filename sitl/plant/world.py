@@ -11,6 +11,7 @@ from typing import Annotated
 import numpy as np
 import pydantic
 
+from companion.geometry import unit_vector3
 from companion.yamlconfig import StrictModel
 
 Positive = Annotated[float, pydantic.Field(gt=0.0)]
@@ -37,10 +38,7 @@ class WallConfig(StrictModel):
     @pydantic.field_validator("normal")
     @classmethod
     def _unit_normal(cls, value: Vec3) -> Vec3:
-        norm = float(np.linalg.norm(value))
-        if norm < 1e-9:
-            raise ValueError("the wall normal must not be zero")
-        return (value[0] / norm, value[1] / norm, value[2] / norm)
+        return unit_vector3(value)
 
     def signed_distance_m(self, point_m: np.ndarray) -> float:
         """Distance of `point_m` in front of the wall surface (negative once behind it)."""
