@@ -29,8 +29,14 @@ def robot() -> RobotDescription:
 
 @pytest.fixture(scope="module")
 def base_config(tmp_path_factory: pytest.TempPathFactory) -> NmpcConfig:
-    # No wall-clock deadline: a loaded machine must not change a closed-loop result.
-    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen", deadline_s=1e6)
+    # No wall-clock deadline: a loaded machine must not change a closed-loop result. These kinematic loops
+    # check the paper's problem, the target plane of E29 included (the runtime's default leaves it out
+    # when no wall is known: design.md decision 17).
+    return NmpcConfig(
+        codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen",
+        deadline_s=1e6,
+        target_plane_without_wall=True,
+    )
 
 
 @pytest.mark.parametrize("preset", ["default", "paper_exact"])
@@ -40,7 +46,9 @@ def test_s1_step_arrives_without_overshoot_and_extends_the_arm(
     config = (
         base_config
         if preset == "default"
-        else NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6)
+        else NmpcConfig.paper_exact(
+            codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6, target_plane_without_wall=True
+        )
     )
     run = kinematic_s1(config, robot)
     target = run.targets_m[-1]
@@ -70,7 +78,9 @@ def test_beyond_terms_stop_the_arm_drifting_after_arrival(robot: RobotDescriptio
     damping terms hold the posture (and the end-effector pitch)."""
     x0 = start_state(robot)
     schedule = step_schedule(ee_position(robot, x0), [(STEP_M, 0.0, 0.0)], 30.0)
-    paper = NmpcConfig.paper_exact(codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6)
+    paper = NmpcConfig.paper_exact(
+        codegen_cache_dir=base_config.codegen_cache_dir, deadline_s=1e6, target_plane_without_wall=True
+    )
     wander = {}
     for name, config in (("default", base_config), ("paper", paper)):
         run = kinematic_closed_loop(NmpcPlanner(robot, config), x0, schedule, 30.0)

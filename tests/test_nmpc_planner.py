@@ -35,7 +35,12 @@ def model(robot: RobotDescription) -> RobotModel:
 def config(tmp_path_factory: pytest.TempPathFactory) -> NmpcConfig:
     # No wall-clock deadline unless a test asks for one (deadline_s=0.0): on a busy machine a solve can
     # take longer than 50 ms, which is not what these tests are about.
-    return NmpcConfig(codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen", deadline_s=1e6)
+    # These tests check the paper's problem, E29's target plane included when no wall is given.
+    return NmpcConfig(
+        codegen_cache_dir=tmp_path_factory.getbasetemp() / "nmpc_codegen",
+        deadline_s=1e6,
+        target_plane_without_wall=True,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -216,6 +221,20 @@ def test_measured_state_inside_the_duct_bound(robot: RobotDescription, config: N
     assert result.violations.velocity <= TOL and result.violations.increment <= TOL  # input limits stay hard
     assert result.u[1, 0] < result.u[0, 0] < approaching[0]  # braking as hard as allowed
     assert planner.stats.relaxed == 1
+
+
+def test_without_a_wall_the_default_has_no_duct_wall_terms(robot: RobotDescription, config: NmpcConfig) -> None:
+    """Design decision 17: no wall known, no virtual one. A target just ahead of the front ducts (inside
+    the target plane's 0.215 m bound) is reached without the relaxed problem, which the paper's plane
+    would need."""
+    x, _ = _hover(robot)
+    front = x[0] + robot.platform.duct_offset_m
+    target = np.array([front + 0.10, 0.0, x[2] - 0.2])
+    default = NmpcPlanner(robot, config.model_copy(update={"target_plane_without_wall": False}))
+    free = default.solve(x, np.zeros(2), target, np.zeros(8), None)
+    assert free.status is NmpcStatus.SOLVED and free.violations.duct_wall_m <= TOL
+    paper = NmpcPlanner(robot, config).solve(x, np.zeros(2), target, np.zeros(8), None)
+    assert paper.status is NmpcStatus.SOLVED_RELAXED  # the plane through the target is 0.1 m from the ducts
 
 
 def test_facing_ducts_follow_yaw_and_wall(planner: NmpcPlanner, robot: RobotDescription) -> None:

@@ -68,8 +68,11 @@ class ControlCoreConfig(StrictModel):
     clik: ClikConfig = ClikConfig()
     two_stage: TwoStageConfig = TwoStageConfig()
     arm: ArmControllerConfig = ArmControllerConfig()
-    target_preview: bool = True
-    """Planners see the mission's targets over their horizon (True) or only the present one."""
+    target_preview: bool = False
+    """Planners see the mission's timed targets over their horizon (True) or only the present one (the
+    paper's S3/S4: a step the planner meets when it comes). Measured on S3 (lockstep, seed 0): with the
+    preview the NMPC leaves each target up to a horizon (1 s) early, 11 cm along x before the switch,
+    which Table 6's maximum fluctuation counts (0.141 m against 0.058 m without)."""
     plan_nominal: bool = True
     """True: the admittance's yield is taken out of the measured joints before planning, so the planner
     and the contact layer never fight: the planner is satisfied once the nominal tool reaches the target

@@ -58,6 +58,14 @@ class NmpcConfig(StrictModel):
     joints keep wandering after arrival (q3/q4 over 45 deg peak to peak with the pitch term, over 100 deg
     without); with 0.01 they settle within 2 deg, arrival 1.1 s instead of 1.0 s, same steady offset."""
 
+    # --- the wall when none is known ----------------------------------------------------------------
+    target_plane_without_wall: bool = False
+    """True: with no wall known, the duct-wall terms (E29-E33) use the plane through each target, normal
+    -x (the paper's stand-in). False (BEYOND): no wall, no wall terms. Measured on S3 (lockstep, seeds
+    0-2): the target plane jumps back with the target on the third segment, puts the platform behind
+    it at once, and the least-violating plan rushes the platform back: 12 % overshoot, maximum
+    fluctuation 0.166 m longitudinal (CLIK 0.058 m)."""
+
     # --- hard constraints (Table 4) -----------------------------------------------------------------
     min_duct_wall_distance_m: Positive = 0.215
     """d_WE,min (E33), for every duct centre and every predicted state."""

@@ -48,6 +48,9 @@ from companion.robot.description import N_DUCTS, RobotDescription
 FEASIBILITY_TOLERANCE = 1e-6
 """A returned plan counts as satisfying a constraint within this (m, rad, m/s or rad/s)."""
 TARGET_PLANE_NORMAL = np.array([-1.0, 0.0, 0.0])
+NO_WALL_DISTANCE_M = 1000.0
+"""With no wall and no target plane, the plane sits this far ahead of the targets: C_WE(d) there is its
+constant floor, with no gradient worth the name."""
 """With no wall known, the paper's E29: a plane through the target with normal -x_world."""
 
 
@@ -432,8 +435,10 @@ class NmpcPlanner:
     def _parameters(
         self, x: np.ndarray, rp: np.ndarray, targets: np.ndarray, u_prev: np.ndarray, wall: WallPlane | None
     ) -> np.ndarray:
-        if wall is None:
+        if wall is None and self.config.target_plane_without_wall:
             points, normal = targets, TARGET_PLANE_NORMAL
+        elif wall is None:  # no wall: a plane so far ahead that its terms vanish and its bounds never bind
+            points, normal = targets + NO_WALL_DISTANCE_M * -TARGET_PLANE_NORMAL, TARGET_PLANE_NORMAL
         else:
             points, normal = np.tile(wall.point_m, (self._n_p, 1)), wall.normal
         # The ducts that face the wall: nearer to it than the platform centre at the measured attitude.
