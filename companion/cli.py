@@ -10,6 +10,7 @@ Sub-commands:
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
   bench loops          the runtime's timing in a SITL flight (arm loop, setpoints, mocap latency, NMPC)
+  bench nmpc           NMPC solve times: the SQP against IPOPT on the same S3 instances
   sweep FILE           a campaign of lockstep runs on Dask (robustness, weight grids); resumable
   sweep-report RESULTS medians and 95 % intervals per planner and metric, with plots
   plot RUN             paper-style figures from a flight log (.mcap, lockstep, SITL or flight)
@@ -102,6 +103,8 @@ def _parser() -> argparse.ArgumentParser:
     bench_sim.add_argument("--repeat", type=int, default=3, help="runs to time; the best is reported (default 3)")
     bench_sim.add_argument("--seed", type=int, default=0)
     add_bench_loops_arguments(bench_kinds.add_parser("loops", help="the runtime's loop timing in a SITL flight"))
+    bench_nmpc = bench_kinds.add_parser("nmpc", help="NMPC solve times: SQP against IPOPT on the S3 instances")
+    bench_nmpc.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     return parser
 
 
@@ -124,6 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sim(args)
         if args.command == "bench" and args.bench == "sim":
             return _bench_sim(args)
+        if args.command == "bench" and args.bench == "nmpc":
+            return _bench_nmpc(args)
         if args.command in ("run", "sitl") or (args.command == "bench" and args.bench == "loops"):
             from companion.runtime import cli as runtime_cli
 
@@ -265,6 +270,33 @@ def _bench_sim(args: argparse.Namespace) -> int:
         f"median {median:.1f} over {len(factors)} runs (physics 1 kHz, flight controller 250 Hz, "
         f"arm loop {scenario.companion.rates.arm_hz:.0f} Hz)"
     )
+    return EXIT_OK
+
+
+def _bench_nmpc(args: argparse.Namespace) -> int:
+    """Solve times of the NMPC on the states a kinematic closed loop of S3 visits: the default SQP (warm
+    started, as in flight) and IPOPT on the identical problems, measured in the same run."""
+    import json
+
+    from companion.control.nmpc.bench import benchmark, kinematic_s3_instances
+
+    instances, _ = kinematic_s3_instances()
+    result: dict[str, Any] = benchmark(instances)
+    sqp, ipopt = result["sqp"], result["ipopt"]
+    print(f"NMPC on {result['instances']} S3 instances (N_p=10, N_m=4, T_s=0.1 s), wall-clock per solve:")
+    for name, r in (("SQP + qpOASES", sqp), ("IPOPT", ipopt)):
+        w = r["wall"]
+        print(
+            f"  {name:<14} median {w['median_ms']:7.3f} ms  mean {w['mean_ms']:7.3f} ms  p99 {w['p99_ms']:7.3f} ms"
+            f"  max {w['max_ms']:7.3f} ms  converged {r['converged']}/{result['instances']}"
+        )
+    print(
+        f"  IPOPT / SQP: median {result['ratio_median_wall']:.1f}x, mean {result['ratio_mean_wall']:.1f}x; "
+        f"largest relative cost difference {result['max_rel_cost_difference']:.1e} "
+        f"({result['cost_disagreements']} above 1e-4). The paper: 42.6 ms mean on a Raspberry Pi 3."
+    )
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     return EXIT_OK
 
 

@@ -30,6 +30,7 @@ BENCH_MISSION = "S1-step"
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, required=True, help="companion.yaml (kind: companion_config)")
     parser.add_argument("--mission", type=Path, default=None, help="mission file (overrides the config's)")
+    parser.add_argument("--check", action="store_true", help="validate the configuration and mission, then exit")
 
 
 def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,6 +60,10 @@ def run_main(args: argparse.Namespace) -> int:
     config = load_runtime_config(args.config)
     mission_path = args.mission if args.mission is not None else config.mission
     mission = load_mission(mission_path)[0] if mission_path is not None else None
+    if args.check:
+        what = f"mission {mission.name} ({len(mission.steps)} steps)" if mission is not None else "no mission"
+        print(f"{args.config}: valid; {what}")
+        return 0
     configure_process()
     return asyncio.run(CompanionRuntime(config, mission).run())
 

@@ -63,6 +63,9 @@ class RatesConfig(StrictModel):
     arm_hz: Annotated[float, pydantic.Field(ge=200.0, le=1000.0)] = 200.0
     setpoint_hz: Annotated[float, pydantic.Field(ge=50.0)] = 50.0
     mission_hz: Positive = 10.0
+    arm_thread_rt_priority: Annotated[int, pydantic.Field(ge=1, le=99)] | None = None
+    """SCHED_FIFO priority for the arm loop's thread alone (the unit's LimitRTPRIO allows up to 40); None
+    keeps it at the process's priority. If the kernel refuses, the loop runs on, with a warning."""
     planner_executor: Literal["thread", "inline"] = "thread"
     """Where the planner's solve runs: a worker thread (off the event loop, the default) or inline."""
 
