@@ -70,7 +70,7 @@ CLEAR = {"in_contact": False, "wall_distance_m": 0.40, "normal_force_n": 0.0}
 
 # One fault per trigger, applied to a nominal in-flight snapshot.
 FAULTS: dict[Trigger, dict[str, Any]] = {
-    T.MOCAP_STALE: {"mocap_frames_missed": 12},
+    T.MOCAP_STALE: {"mocap_frames_missed": 30},
     T.POSE_JUMP: {"mocap_jump_m": 0.2},
     T.BODY_SWAP: {"mocap_swap_rejected": True},
     T.FC_HEARTBEAT_LOST: {"fc_heartbeat_age_s": 3.0},
@@ -319,7 +319,7 @@ def test_doc_holds_exactly_the_generated_matrix() -> None:
 # --- thresholds ------------------------------------------------------------------------------------------
 
 THRESHOLDS = [
-    ("mocap_frames_missed", 11, 12, T.MOCAP_STALE),
+    ("mocap_frames_missed", 29, 30, T.MOCAP_STALE),
     ("mocap_jump_m", 0.10, 0.1001, T.POSE_JUMP),
     ("fc_heartbeat_age_s", 2.5, 2.5001, T.FC_HEARTBEAT_LOST),
     ("offboard_rejections", 2, 3, T.OFFBOARD_REJECTED),
@@ -402,7 +402,7 @@ def test_offboard_drop_needs_our_stream_and_no_request_of_ours() -> None:
 def test_our_own_hand_over_is_not_an_offboard_drop() -> None:
     flight = Flight()
     flight.at(0.0)
-    flight.at(0.1, mocap_frames_missed=20)  # we ask the autopilot for HOLD
+    flight.at(0.1, mocap_frames_missed=40)  # we ask the autopilot for HOLD
     flight.at(0.2, mode_offboard=False)
     assert T.OFFBOARD_DROPPED not in flight.supervisor.fired
 
@@ -436,7 +436,7 @@ def test_no_de_escalation_without_reset() -> None:
 def test_reset_returns_to_nominal_and_resumes_streaming() -> None:
     flight = Flight()
     flight.at(0.0)
-    flight.at(0.1, mocap_frames_missed=12)
+    flight.at(0.1, mocap_frames_missed=30)
     flight.at(0.2, mocap_frames_missed=0)
     assert flight.at(0.3).stream_setpoints is False
     flight.supervisor.reset(0.4)

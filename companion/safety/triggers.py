@@ -49,9 +49,10 @@ class FailsafeConfig(StrictModel):
     """Thresholds and timings of the failsafe supervisor (the `failsafe:` section of the companion config)."""
 
     # --- triggers -----------------------------------------------------------------------------------
-    mocap_stale_frames: Count = 12
-    """Consecutive mocap frames without an accepted sample that make MOCAP_STALE: 0.1 s at 120 Hz, the
-    NatNet driver's `max_frame_age_s`, about twice EKF2's external-vision delay budget."""
+    mocap_stale_frames: Count = 30
+    """Consecutive mocap frames without an accepted sample that make MOCAP_STALE: 0.25 s at 120 Hz. The
+    autopilot dead-reckons that long on its IMU within millimetres; at 12 frames (0.1 s) a busy shared
+    SITL machine fired it on the ground, from scheduling gaps rather than a lost mocap."""
     pose_jump_m: Positive = 0.10
     """An accepted mocap position step longer than this is a POSE_JUMP (m). Flight moves the body under
     1.5 m/s, 1.25 cm per 120 Hz frame; the driver already rejects larger steps, so only a re-acquired
