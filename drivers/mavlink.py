@@ -77,8 +77,6 @@ Message = Any  # a pymavlink message object (untyped library)
 Positive = Annotated[float, pydantic.Field(gt=0.0)]
 Byte = Annotated[int, pydantic.Field(ge=0, le=255)]
 
-# Seconds from the Unix epoch to 2015-01-01, the origin of MAVLink signing timestamps (10 us units).
-_SIGNING_EPOCH_S = 1_420_070_400
 _STATUSTEXT_CHUNK = 50  # characters per STATUSTEXT; a shorter chunk ends a multi-chunk text
 
 
@@ -181,16 +179,20 @@ class MavlinkCodec:
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         self.stats: Counter[str] = Counter()
+        self.verifier: Any = None
         if signing is not None:
+            from drivers.mavlink_keys import install_signature_verifier  # it builds on this module
+
             s = self.mav.signing
-            s.secret_key = bytes.fromhex(signing.key_hex)
             s.link_id = signing.link_id
             s.sign_outgoing = True
-            # The signing protocol's timestamp is wall-clock time by definition (replay protection
-            # across reboots), not a timeout: the one place time.time() is meant.
-            s.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
-            accept = signing.accept_unsigned
-            s.allow_unsigned_callback = lambda _mav, _msgid: accept
+            # pymavlink's own check records a stream's timestamp before the signature is verified (one
+            # forged packet blocks the real sender) and lets accept_unsigned pass badly signed packets;
+            # the verifier checks the signature first. The signing timestamp is wall-clock time by
+            # definition (replay protection across reboots), clamped at its 2015 epoch.
+            self.verifier = install_signature_verifier(
+                self.mav, [bytes.fromhex(signing.key_hex)], accept_unsigned=signing.accept_unsigned
+            )
 
     def encode(self, message: Message) -> bytes:
         data: bytes = message.pack(self.mav)

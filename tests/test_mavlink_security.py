@@ -217,6 +217,12 @@ def test_every_truncation_and_every_bit_flip_of_a_signed_command_is_rejected() -
     assert [m.get_type() for m in receiver.decode(packet, datagram=True)] == ["COMMAND_LONG"]  # still works
 
 
+def _stock_pymavlink(codec: MavlinkCodec, accept_unsigned: bool = False) -> None:
+    """Take the codec's verifier out again: pymavlink's own signature check, as shipped."""
+    del codec.mav.check_signature
+    codec.mav.signing.allow_unsigned_callback = lambda _mav, _msgid: accept_unsigned
+
+
 def test_stock_pymavlink_records_forged_timestamps_and_the_verifier_does_not() -> None:
     """A forged packet (no key) stamped near the end of time: with pymavlink's own check the genuine ground
     station's next command is then refused as a replay, and every forged stream id stays in memory."""
@@ -225,9 +231,9 @@ def test_stock_pymavlink_records_forged_timestamps_and_the_verifier_does_not() -
     heard: dict[bool, list[str]] = {}
     streams: dict[bool, int] = {}
     for hardened in (False, True):
-        receiver = MavlinkCodec(1, 1, SigningConfig(key_hex=KEY))
-        if hardened:
-            install_signature_verifier(receiver.mav, [bytes.fromhex(KEY)])
+        receiver = MavlinkCodec(1, 1, SigningConfig(key_hex=KEY))  # the codec installs the verifier
+        if not hardened:
+            _stock_pymavlink(receiver)
         assert receiver.decode(forgery, datagram=True) == []
         genuine = gcs_mav(KEY)
         heard[hardened] = [m.get_type() for m in receiver.decode(arm_command(genuine).pack(genuine), datagram=True)]
@@ -244,8 +250,8 @@ def test_accept_unsigned_accepts_unsigned_but_never_a_bad_signature() -> None:
     results = {}
     for hardened in (False, True):
         receiver = MavlinkCodec(1, 1, SigningConfig(key_hex=KEY, accept_unsigned=True))
-        if hardened:
-            install_signature_verifier(receiver.mav, [bytes.fromhex(KEY)], accept_unsigned=True)
+        if not hardened:
+            _stock_pymavlink(receiver, accept_unsigned=True)
         results[hardened] = [
             len(receiver.decode(arm_command(m).pack(m), datagram=True)) for m in (unsigned, wrong, unsigned)
         ]
