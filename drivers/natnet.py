@@ -26,7 +26,8 @@ server-side latency too.
 
 Outlier rejection (`RigidBodyTracker`): out-of-order frames, missing body, "not tracked" frames, non-finite
 or non-unit poses, position steps larger than `max_step_m + max_speed_mps * dt`, and identity swaps (after
-a jump, another body sits where ours was; or another body coincides with ours). A jump that persists
+a jump, another body sits where ours was, within `swap_radius_m + swap_speed_mps * dt`; or another body
+coincides with ours). A jump that persists
 consistently for `reacquire_frames` frames is accepted as the new track (logged), so one bad reference
 sample cannot lock the driver out forever; a persisting swap is never accepted.
 
@@ -148,6 +149,9 @@ class NatNetClientConfig(StrictModel):
     """Plus this speed times the time between them (covers dropouts), above the robot's flight envelope."""
     swap_radius_m: NonNegative = 0.05
     """Another body this close to ours is an identity swap; distinct rigid bodies cannot be this close."""
+    swap_speed_mps: NonNegative = 0.5
+    """After a jump, the swap radius around our last accepted pose grows at this speed (how far the robot
+    can have gone since, holding or slowing down): a swap that lasts is still seen as one."""
     reacquire_frames: Annotated[int, pydantic.Field(ge=1)] = 12
     """Consistent frames (0.1 s at 120 Hz) before a persistent jump is accepted as the new track."""
     clock_sync_window_s: Positive = 10.0
@@ -211,6 +215,7 @@ class TrackerLimits:
     max_speed_mps: float = 5.0
     swap_radius_m: float = 0.05
     reacquire_frames: int = 12
+    swap_speed_mps: float = 0.5
 
 
 class RigidBodyTracker:
@@ -263,10 +268,14 @@ class RigidBodyTracker:
             if b.body_id != self.body_id and b.tracking_valid
         ]
         last = self.last
-        if last is not None and np.linalg.norm(pose.position_m - last.position_m) > self._allowed_step_m(last, pose):
-            if any(np.linalg.norm(p - last.position_m) <= self.limits.swap_radius_m for p in others):
-                return self._reject(RejectReason.SWAP)  # ours jumped away and another body took its place
-            return self._jump(pose)
+        if last is not None:
+            step_m = float(np.linalg.norm(pose.position_m - last.position_m))
+            since_s = max(0.0, pose.capture_time_s - last.capture_time_s)
+            radius = self.limits.swap_radius_m + self.limits.swap_speed_mps * since_s
+            if step_m > self.limits.max_step_m and any(np.linalg.norm(p - last.position_m) <= radius for p in others):
+                return self._reject(RejectReason.SWAP)  # ours went away and another body took its place
+            if step_m > self._allowed_step_m(last, pose):
+                return self._jump(pose)
         if any(np.linalg.norm(p - pose.position_m) <= self.limits.swap_radius_m for p in others):
             return self._reject(RejectReason.SWAP)
         return self._accept(pose)
@@ -355,7 +364,8 @@ class NatNetClient:
     def __init__(self, config: NatNetClientConfig, *, clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
         self._clock = clock
-        limits = TrackerLimits(config.max_step_m, config.max_speed_mps, config.swap_radius_m, config.reacquire_frames)
+        c = config
+        limits = TrackerLimits(c.max_step_m, c.max_speed_mps, c.swap_radius_m, c.reacquire_frames, c.swap_speed_mps)
         self._tracker = RigidBodyTracker(
             config.rigid_body_id if config.rigid_body_id is not None else -1, limits, config.axes
         )

@@ -2,13 +2,17 @@
 applies them through the emulators' fault hooks.
 
 A schedule is a YAML file (`kind: fault_schedule`, `schema_version: 1`; shipped examples in
-`sitl/faults/`), a list of faults, each starting at `at_s` (simulated seconds since the world started)
-and lasting `duration_s` (omitted: to the end of the run):
+`sitl/faults/`), a list of faults, each starting at `at_s` and lasting `duration_s` (omitted: to the end
+of the run). `at_s` counts simulated seconds on the schedule's `clock`: since the world started (`world`,
+the default), since the vehicle first armed (`first_arming`), or since the tool first touched the wall
+(`first_contact`, a contact force above CONTACT_CLOCK_FORCE_N): the last two tie a fault to the flight
+whatever the time the companion took to start or to reach the wall:
 
   kind               what the world does                                    hook
   mocap_dropout      NatNet streams no frames                               NatNetServer.set_dropout
   mocap_latency      frames leave `latency_s` later (kept in order)         NatNetServer.set_extra_latency
-  rigid_body_swap    the body streams a pose moved by offset_m / yaw_deg    NatNetServer.set_pose_override
+  rigid_body_swap    the body streams a pose moved by offset_m / yaw_deg,   NatNetServer.set_pose_override
+                     or exchanges poses with body `with_body_id`
   mavlink_loss       datagrams dropped with p_in / p_out (both links)       MavlinkServer.set_loss
   mavlink_delay      every datagram delivered `delay_s` late, both ways     MavlinkServer.set_delay
   autopilot_reboot   MAVLink silent for duration_s, then a new boot         MavlinkServer.reboot
@@ -70,6 +74,9 @@ class FaultError(CompanionError, RuntimeError):
     """A fault cannot be applied to this world (an emulator it needs is missing)."""
 
 
+CONTACT_CLOCK_FORCE_N = 0.2
+"""The wall contact force that starts a `first_contact` clock (N): a touch, above the sensor's noise."""
+
 # --- the schedule ------------------------------------------------------------------------------------
 
 
@@ -121,11 +128,17 @@ class RigidBodySwap(_Fault):
     """Where the other body is, relative to the true one, world frame (m)."""
     yaw_deg: Finite = 0.0
     """Its heading relative to the true one, about world z (deg)."""
+    with_body_id: int | None = None
+    """Another streamed body (the world streams a static reference as 2): the two exchange poses, as
+    when Motive relabels two assets; offset_m and yaw_deg must then be left out."""
 
     @pydantic.model_validator(mode="after")
     def _moves(self) -> RigidBodySwap:
-        if not any(self.offset_m) and self.yaw_deg == 0.0:
-            raise ValueError("a rigid_body_swap needs a non-zero offset_m or yaw_deg")
+        moved = any(self.offset_m) or self.yaw_deg != 0.0
+        if self.with_body_id is None and not moved:
+            raise ValueError("a rigid_body_swap needs a non-zero offset_m or yaw_deg, or with_body_id")
+        if self.with_body_id is not None and (moved or self.with_body_id == self.body_id):
+            raise ValueError("a rigid_body_swap with_body_id names another body and has no offset_m or yaw_deg")
         return self
 
     def channel(self) -> tuple[Any, ...]:
@@ -220,6 +233,9 @@ class FaultSchedule(StrictModel):
     schema_version: Literal[1]
     name: str = ""
     description: str = ""
+    clock: Literal["world", "first_arming", "first_contact"] = "world"
+    """What `at_s` counts from: the world's start, the vehicle's first arming, or the tool's first touch
+    of the wall (nothing fires before)."""
     faults: list[Fault] = pydantic.Field(default_factory=list)
 
     @pydantic.field_validator("faults")
@@ -417,7 +433,7 @@ def _mocap_latency(fault: MocapLatency, world: FaultTarget) -> Undo:
 def _rigid_body_swap(fault: RigidBodySwap, world: FaultTarget) -> Undo:
     natnet = _need(world.natnet)
     w, x, y, z = quat_from_rotation_vector(np.array([0.0, 0.0, math.radians(fault.yaw_deg)])).tolist()
-    natnet.set_pose_override(fault.body_id, PoseOverride(fault.offset_m, (w, x, y, z)))
+    natnet.set_pose_override(fault.body_id, PoseOverride(fault.offset_m, (w, x, y, z), fault.with_body_id))
     return lambda: natnet.set_pose_override(fault.body_id, None)
 
 

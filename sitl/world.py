@@ -31,7 +31,7 @@ from sitl.autopilot.mavlink_server import MavlinkServer, MavlinkServerConfig
 from sitl.devices.natnet_server import BodyState, NatNetServer, NatNetServerConfig, RigidBodyDefinition
 from sitl.devices.netcan import NetCanEmulator, start_on_slcan_pty
 from sitl.devices.servo_bus import ServoBusEmulator
-from sitl.faults import FaultInjector, FaultSchedule
+from sitl.faults import CONTACT_CLOCK_FORCE_N, FaultInjector, FaultSchedule
 from sitl.plant.mjcf import NAMES
 from sitl.scenario import Scenario
 from sitl.vehicle import SimulatedVehicle, start_state
@@ -44,6 +44,10 @@ PACE_PERIOD_S = 0.002
 MAX_CATCH_UP_S = 0.008
 RIGID_BODY_ID = 1
 RIGID_BODY_NAME = "robot"
+# A static tracked object on the floor, as every lab has one (a calibration square): what Motive can swap
+# the robot's label with (the rigid_body_swap fault's with_body_id).
+REFERENCE_BODY = BodyState(2, np.array([-1.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), True)
+REFERENCE_BODY_NAME = "reference"
 SERVO_IDS = (1, 2, 3, 4)
 SERVO_BAUD = 1_000_000
 
@@ -110,7 +114,7 @@ class PlantPorts:
         return self._wrench
 
     def poses(self) -> list[BodyState]:
-        return [self._pose]
+        return [self._pose, REFERENCE_BODY]
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,9 @@ class SitlWorld:
         self.scenario = scenario
         self.faults = faults
         self.injector: FaultInjector | None = None
+        self._fault_clock = "world" if faults is None else faults.clock
+        self._fault_clock_origin_s: float | None = 0.0 if self._fault_clock == "world" else None
+        """Simulated time at which the fault schedule's clock reads 0 (None: not started yet)."""
         self.robot = robot if robot is not None else load_robot_description()
         s = scenario.start
         start = start_state(s.position_m, s.yaw_deg, s.joints_deg, s.airborne)
@@ -165,7 +172,10 @@ class SitlWorld:
         natnet_config = NatNetServerConfig(
             command_port=0,
             data_port=0,
-            rigid_bodies=(RigidBodyDefinition(name=RIGID_BODY_NAME, body_id=RIGID_BODY_ID),),
+            rigid_bodies=(
+                RigidBodyDefinition(name=RIGID_BODY_NAME, body_id=RIGID_BODY_ID),
+                RigidBodyDefinition(name=REFERENCE_BODY_NAME, body_id=REFERENCE_BODY.body_id),
+            ),
             rate_hz=mocap.rate_hz,
             latency_s=mocap.latency_s,
             position_noise_m=mocap.position_noise_m,
@@ -207,10 +217,24 @@ class SitlWorld:
             self.vehicle.advance_to(round(step_to / self.vehicle.plant.dt_s) * self.vehicle.plant.dt_s)
             self.ports.publish()
             if self.injector is not None:
-                self.injector.tick(self.vehicle.t_s)
+                self._tick_faults()
             if self.mavlink is not None:
                 self.mavlink.tick()  # telemetry due at the new simulated time
             await asyncio.sleep(PACE_PERIOD_S if lag < MAX_CATCH_UP_S else 0.0)
+
+    def _tick_faults(self) -> None:
+        assert self.injector is not None
+        t = self.vehicle.t_s
+        if self._fault_clock_origin_s is None and self._fault_clock_starts():
+            self._fault_clock_origin_s = t
+            log.info("fault schedule clock (%s) started at world %.3f s", self._fault_clock, t)
+        if self._fault_clock_origin_s is not None:
+            self.injector.tick(t - self._fault_clock_origin_s)
+
+    def _fault_clock_starts(self) -> bool:
+        if self._fault_clock == "first_arming":
+            return self.vehicle.autopilot.state.armed
+        return float(np.linalg.norm(self.vehicle.plant.contact_force_n)) > CONTACT_CLOCK_FORCE_N
 
     def endpoints(self) -> WorldEndpoints:
         assert self.natnet is not None and self.servo_bus is not None

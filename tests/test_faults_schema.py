@@ -185,6 +185,20 @@ def test_an_empty_schedule_is_valid() -> None:
             """,
             f"{PATH}:4: faults.0.at_s: Input should be greater than or equal to 0",
         ),
+        (
+            """\
+            faults:
+              - {kind: rigid_body_swap, at_s: 1.0, with_body_id: 2, offset_m: [0.1, 0, 0]}
+            """,
+            f"{PATH}:4: faults.0: a rigid_body_swap with_body_id names another body and has no offset_m or yaw_deg",
+        ),
+        (
+            """\
+            clock: arming
+            faults: []
+            """,
+            f"{PATH}:3: clock: Input should be 'world', 'first_arming' or 'first_contact'",
+        ),
         (  # two faults on one target that overlap would undo each other
             """\
             name: overlap

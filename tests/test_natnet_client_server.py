@@ -43,6 +43,7 @@ from sitl.devices.natnet_server import (
     BodyState,
     NatNetServer,
     NatNetServerConfig,
+    PoseOverride,
     RigidBodyDefinition,
     serve_natnet,
 )
@@ -291,6 +292,23 @@ async def test_a_body_swap_is_rejected() -> None:
 
 
 @pytest.mark.asyncio
+async def test_the_server_swap_hook_exchanges_two_bodies_and_the_client_rejects_it() -> None:
+    async with (
+        running() as (server, scene),
+        NatNetClient(client_config(server)) as client,
+    ):
+        await client.wait_sample(2.0)
+        server.set_pose_override(1, PoseOverride(swap_with=2))
+        swapped_at = scene.calls
+        await until(lambda: client.stats().rejected["swap"] >= 3)
+        server.set_pose_override(1, None)
+        await until(lambda: client.peek() is not None and client.peek().frame_number > swapped_at + 8)  # type: ignore[union-attr]
+        stats = client.stats()
+        assert stats.rejected["jump"] == 0 and stats.reacquisitions == 0  # a swap, never taken for a jump
+        assert client.latest(1.0).position_m == pytest.approx(scene.states[1].position_m, abs=1e-6)
+
+
+@pytest.mark.asyncio
 async def test_tracking_loss_is_reported_and_the_pose_is_frozen() -> None:
     async with running() as (server, scene), NatNetClient(client_config(server)) as client:
         await client.wait_sample(2.0)
@@ -531,6 +549,18 @@ def test_tracker_accepts_a_persistent_jump_as_the_new_track() -> None:
     results = [feed(tracker, 0.01 * k, (1, (1.0 + 0.001 * k, 0.0, 1.0), True)) for k in range(1, 4)]
     assert results[:2] == [RejectReason.JUMP, RejectReason.JUMP] and isinstance(results[2], RigidBodyPose)
     assert tracker.reacquisitions == 1
+
+
+def test_a_swap_stays_a_swap_while_the_robot_drifts_from_its_last_accepted_pose() -> None:
+    """Measured in SITL (test_body_swap): during a 0.5 s swap the robot moved more than swap_radius_m from
+    its last accepted pose; the label stuck on the other body then passed as a persistent jump and was
+    re-acquired. The radius grows with swap_speed_mps over the time since that pose."""
+    tracker = RigidBodyTracker(1, TrackerLimits(reacquire_frames=3))
+    feed(tracker, 0.0, (1, (0.0, 0.0, 1.0), True), (2, (-1.0, 1.0, 0.0), True))
+    for k in range(1, 61):  # the robot drifts at 0.3 m/s (0.15 m in 0.5 s) under the other body's label
+        drifted = (0.3 * 0.01 * k, 0.0, 1.0)
+        assert feed(tracker, 0.01 * k, (1, (-1.0, 1.0, 0.0), True), (2, drifted, True)) is RejectReason.SWAP
+    assert tracker.reacquisitions == 0
 
 
 def test_tracker_rejects_swaps_and_coincident_bodies() -> None:

@@ -136,6 +136,9 @@ class PoseOverride:
     """Added to the true position, project world frame (m)."""
     rotation_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     """World-frame rotation applied on top of the true attitude."""
+    swap_with: int | None = None
+    """Another streamed body: the two exchange poses (Motive labels each asset with the other's markers),
+    and the offset and rotation are not used."""
 
 
 class RigidBodyDefinition(StrictModel):
@@ -391,10 +394,15 @@ class NatNetServer:
         t = self._clock()
         self._frame_number += 1
         self._counts["captured"] += 1
-        states = {s.body_id: s for s in self._source()}
+        true = {s.body_id: s for s in self._source()}
+        states = dict(true)
         for body_id, override in self._overrides.items():
-            if body_id in states:
-                states[body_id] = _overridden(states[body_id], override)
+            other = override.swap_with
+            if other is not None and body_id in true and other in true:
+                states[body_id] = dataclasses.replace(true[other], body_id=body_id)
+                states[other] = dataclasses.replace(true[body_id], body_id=other)
+            elif other is None and body_id in true:
+                states[body_id] = _overridden(true[body_id], override)
         bodies, marker_sets, labeled = [], [], []
         for definition in self._definitions:
             body, markers = self._body(definition, states.get(definition.body_id))
