@@ -48,6 +48,10 @@ TAKEOFF_TOLERANCE_M = 0.15
 # Target depth behind the surface while regulating a contact force: the planner keeps pressing and the
 # admittance's force set-point decides how hard (m).
 FORCE_MODE_PRESS_DEPTH_M = 0.02
+# approach_wall: the tool must stay this close to the standoff point for this long before the creep
+# starts; a tool that only passes through it at speed would hit the wall faster than the creep speed.
+STANDOFF_TOLERANCE_M = 0.01
+STANDOFF_SETTLE_S = 0.5
 
 
 class FcRequest(enum.Enum):
@@ -298,7 +302,9 @@ class MissionRunner:
             return True
         if self._phase == "standoff":
             assert self._target_m is not None
-            if np.linalg.norm(obs.ee_position_m - self._target_m) <= 0.01:
+            if np.linalg.norm(obs.ee_position_m - self._target_m) > STANDOFF_TOLERANCE_M:
+                self._phase_s = obs.t_s  # the settling time counts from the last time it was outside
+            elif obs.t_s - self._phase_s >= STANDOFF_SETTLE_S:
                 self._phase, self._phase_s = "creep", obs.t_s
             return False
         travel = p.creep_speed_mps * (obs.t_s - self._phase_s)
