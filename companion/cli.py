@@ -11,6 +11,7 @@ Sub-commands:
   bench sim            measure the lockstep simulation's real-time factor
   bench loops          the runtime's timing in a SITL flight (arm loop, setpoints, mocap latency, NMPC)
   bench nmpc           NMPC solve times: the SQP against IPOPT on the same S3 instances
+  soak --minutes N     hover and contact cycles over the wire with random faults: leaks, watchdog, failsafes
   sweep FILE           a campaign of lockstep runs on Dask (robustness, weight grids); resumable
   sweep-report RESULTS medians and 95 % intervals per planner and metric, with plots
   plot RUN             paper-style figures from a flight log (.mcap, lockstep, SITL or flight)
@@ -72,9 +73,11 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0)
 
     from companion.runtime.cli import add_bench_loops_arguments, add_run_arguments, add_sitl_arguments
+    from companion.runtime.soak import add_soak_arguments
 
     add_sitl_arguments(commands.add_parser("sitl", help="fly a mission over the wire against a SITL world"))
     add_run_arguments(commands.add_parser("run", help="the robot's runtime: links up, fly the mission, exit"))
+    add_soak_arguments(commands.add_parser("soak", help="hover and contact cycles with random faults in SITL"))
 
     compare = commands.add_parser("compare", help="NMPC against CLIK on the same scenarios and seeds (Table 6)")
     compare.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="e.g. S3 S4")
@@ -135,6 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.command == "run":
                 return runtime_cli.run_main(args)
             return runtime_cli.sitl_main(args) if args.command == "sitl" else runtime_cli.bench_loops_main(args)
+        if args.command == "soak":
+            from companion.runtime.soak import soak_main
+
+            return soak_main(args)
         if args.command == "check":
             return _check(args)
         if args.command == "compare":

@@ -17,9 +17,11 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import datetime
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -97,6 +99,13 @@ def _percentiles_ms(values: deque[float]) -> dict[str, float]:
     return {"p50": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max()), "n": len(v)}
 
 
+def _torque_off(command: ServoCommand) -> ServoCommand:
+    """The command the servos get while the failsafe has the arm torqued off: no current."""
+    zero = np.zeros_like(command.current_a)
+    saturated = np.zeros_like(command.saturated)
+    return dataclasses.replace(command, current_a=zero, torque_nm=zero.copy(), saturated=saturated)
+
+
 @dataclass
 class RuntimeReport:
     """What a run measured about itself (the timing report of `companion bench loops`); the series keep
@@ -162,6 +171,13 @@ class CompanionRuntime:
         self.servos: DynamixelBus | None = None
         self.force: AtiNetCanSensor | None = None
         self._streaming = False
+        self._last_mode = "UNKNOWN"
+        self._offboard_taken = False
+        """OFFBOARD was left without the companion asking: never ask for it again in this run."""
+        self.first_armed_s: float | None = None
+        """Runtime time at which the autopilot first reported itself armed (None: not yet)."""
+        self.first_contact_s: float | None = None
+        """Runtime time at which the control core first detected contact with the wall (None: not yet)."""
         self._stop = asyncio.Event()
         self._exit_code = EXIT_OK
         self._planner_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
@@ -170,6 +186,7 @@ class CompanionRuntime:
         self._status_texts_seen_s = -float("inf")
         self._runner_events_logged = 0
         self._arm_stats: CurrentLoopStats | None = None
+        self._arm_thread_ready = False
         self.run_dir = config.log_dir
         """This run's folder (log.mcap, metrics.json, timing.json), named when the run starts."""
 
@@ -185,6 +202,7 @@ class CompanionRuntime:
 
     async def _bring_up(self, stack: contextlib.AsyncExitStack) -> None:
         links = self.config.links
+        self.notifier.extend_timeout(links.bring_up_timeout_s + 5.0)  # systemd waits for READY this long
         async with asyncio.timeout(links.bring_up_timeout_s):
             self.link = FlightControllerLink(links.mavlink, clock=self.clock)
             await self.link.start()
@@ -261,10 +279,15 @@ class CompanionRuntime:
 
     def _arm_step(self, states: ServoStates) -> list[float]:
         """One arm cycle (bus thread): joints in, the control core's currents out."""
+        if not self._arm_thread_ready:
+            self._arm_thread_ready = True
+            self._raise_arm_thread_priority()
         t = self.now()
         self.state.on_servos(t, states)
         joints = self.state.joints()
         reference, command = self.core.arm_command(t, joints, self.state.platform_motion())
+        if self.failsafe.servo_currents_off:  # log (and ramp down from, at shutdown) what the servos get
+            command = _torque_off(command)
         self.recorder.arm(t, joints, reference, command)
         self._last_command = command
         self.watchdog.heartbeat("arm")
@@ -275,6 +298,16 @@ class CompanionRuntime:
         if self.failsafe.servo_currents_off:
             return [0.0] * len(command.current_a)
         return self.state.to_servo_currents(command.current_a).tolist()
+
+    def _raise_arm_thread_priority(self) -> None:
+        priority = self.config.rates.arm_thread_rt_priority
+        if priority is None:
+            return
+        try:  # pid 0 is the calling thread on Linux: only the arm loop becomes real-time
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            log.info("arm loop thread at SCHED_FIFO priority %d", priority)
+        except (OSError, AttributeError) as exc:
+            log.warning("arm loop thread stays at normal priority: %s", exc)
 
     def _on_servo_read_failure(self, exc: DriverError, in_a_row: int) -> None:
         # One lost reply is the bus's ordinary life; a run of them is a dead bus (the servos' own
@@ -353,6 +386,11 @@ class CompanionRuntime:
                 self._exit_code = EXIT_MISSION_FAILED
                 return
             observation = self._observe()
+            self._note_mode(observation.mode)
+            if self.first_armed_s is None and observation.armed:
+                self.first_armed_s = observation.t_s
+            if self.first_contact_s is None and observation.in_contact:
+                self.first_contact_s = observation.t_s
             out = self.runner.step(observation)
             log.debug(
                 "mission %s: mode %s armed %s landed %s platform %s",
@@ -364,12 +402,24 @@ class CompanionRuntime:
             )
             self._streaming = out.stream_setpoints
             for request, argument in out.requests:
+                if request == FcRequest.OFFBOARD and self._offboard_taken:
+                    continue  # someone else took the vehicle out of OFFBOARD: never fight for it (OFFBOARD_DROPPED)
                 asyncio.create_task(self._send_request(request, argument), name=f"fc-{request.value}")  # noqa: RUF006
             if out.state in (RunnerState.DONE, RunnerState.ABORTED):
                 self.report.mission_outcome = out.state.value
                 self._exit_code = EXIT_OK if out.state == RunnerState.DONE else EXIT_MISSION_FAILED
                 self.request_stop(f"mission {out.state.value}" + (f": {out.message}" if out.message else ""))
                 return
+
+    def _note_mode(self, mode: str) -> None:
+        """OFFBOARD left without the companion asking (a pilot, the autopilot's own failsafe): the mission
+        runner would ask for it again at once (its pre-roll condition holds), before the supervisor, 50 Hz,
+        has seen the drop; from then on no OFFBOARD request is sent."""
+        if self._last_mode == "OFFBOARD" and mode != "OFFBOARD" and not self.failsafe.mode_change_requested:
+            if not self._offboard_taken:
+                self._event(f"OFFBOARD left for {mode} without a request: not asking for it again")
+            self._offboard_taken = True
+        self._last_mode = mode
 
     def _observe(self) -> MissionInputs:
         assert self.link is not None
@@ -438,6 +488,13 @@ class CompanionRuntime:
         result = getattr(self.core.rate_planner, "last_result", None)
         return result is not None and result.solver_status == NmpcStatus.DEADLINE_MISSED
 
+    def request_abort(self, reason: str) -> None:
+        """The operator's abort (SIGUSR1 here; a ground-station command can call it too): the supervisor's
+        OPERATOR_ABORT backs away from the wall and holds for the operator."""
+        if not self.health.counters.operator_abort:
+            self.health.counters.operator_abort = True
+            self._event(f"operator abort: {reason}")
+
     def _on_stop_signal(self, name: str) -> None:
         """SIGTERM or SIGINT: the supervisor backs away, retracts and hands over; then the run ends (bounded)."""
         if self.health.counters.sigterm:
@@ -495,6 +552,8 @@ class CompanionRuntime:
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, self._on_stop_signal, sig.name)
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(signal.SIGUSR1, self.request_abort, "SIGUSR1")
         try:
             async with contextlib.AsyncExitStack() as stack:
                 stack.callback(self._planner_pool.shutdown, wait=False, cancel_futures=True)
@@ -520,7 +579,7 @@ class CompanionRuntime:
                 self._event(f"fault: {type(exc).__name__}: {exc}")
             self._exit_code = EXIT_FAULT
         finally:
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
                 with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                     loop.remove_signal_handler(sig)
         if self.runner is not None:
