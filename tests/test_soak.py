@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.runtime.soak import SoakOptions, draw_schedule, run_soak
+from companion.runtime.soak import SoakOptions, draw_schedule, run_soak, schedule_file
 
 KEYS = {"kind", "schema_version", "duration_s", "cycles_flown", "cycles", "failsafes", "safety", "memory", "tasks",
         "threads", "open_files", "watchdog", "faults_injected", "tracemalloc_top"}  # fmt: skip
@@ -21,10 +21,10 @@ def test_the_fault_draw_is_seeded_and_never_overlaps(tmp_path: Path) -> None:
     a, b = draw_schedule(options, 600.0), draw_schedule(options, 600.0)
     assert a == b and a != draw_schedule(SoakOptions(duration_s=600.0, out_dir=tmp_path, seed=8), 600.0)
     assert len({f["template"] for f in a}) > 3  # several kinds in ten minutes
-    from sitl.faults import FaultSchedule  # the world's own schema accepts the draw (no overlap on a target)
+    from sitl.faults import load_fault_schedule  # the world loads the file it is given (no overlap, no alias)
 
-    entries = [{k: v for k, v in f.items() if k != "template"} for f in a]
-    FaultSchedule.model_validate({"kind": "fault_schedule", "schema_version": 1, "faults": entries})
+    schedule = load_fault_schedule(schedule_file(a, tmp_path / "faults.yaml"))
+    assert [f.kind for f in schedule.faults] == [f["kind"] for f in a]
 
 
 @pytest.mark.slow

@@ -152,10 +152,18 @@ def draw_schedule(options: SoakOptions, horizon_s: float) -> list[dict[str, Any]
     return faults
 
 
-def _schedule_file(faults: list[dict[str, Any]], path: Path) -> Path:
+class _PlainDumper(yaml.SafeDumper):
+    """Writes a value shared by two drawn faults twice: the schedule loader refuses anchors and aliases."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
+def schedule_file(faults: list[dict[str, Any]], path: Path) -> Path:
+    """The drawn faults as the schedule file `sitl up --faults` reads."""
     entries = [{k: v for k, v in f.items() if k != "template"} for f in faults]
     data = {"kind": "fault_schedule", "schema_version": 1, "name": "soak", "faults": entries}
-    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    path.write_text(yaml.dump(data, Dumper=_PlainDumper, sort_keys=False), encoding="utf-8")
     return path
 
 
@@ -364,7 +372,7 @@ def run_soak(options: SoakOptions) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     missions = _write_missions(out)
     faults = draw_schedule(options, options.duration_s + CYCLE_TIMEOUT_S)
-    schedule = _schedule_file(faults, out / "faults.yaml")
+    schedule = schedule_file(faults, out / "faults.yaml")
     windows = [(f["at_s"], f["at_s"] + f["duration_s"]) for f in faults if f["kind"] == "nmpc_failure"]
     offboard = options.offboard_port or _free_udp_port()
     gcs = options.gcs_port or _free_udp_port()
