@@ -85,8 +85,8 @@ class SitlWorldHandle(NamedTuple):
     log_file: Path
     """The world's stdout and stderr."""
     started_s: float
-    """Monotonic time at which the endpoints appeared: the world's clock (its faults' `at_s`) started at
-    most one poll (0.1 s) before."""
+    """Monotonic time at which the endpoints appeared: the world's clock (zero of a `world` fault clock)
+    started at most one poll (0.1 s) before."""
     pid: int
 
 

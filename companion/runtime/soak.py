@@ -134,9 +134,10 @@ def _template(name: str) -> list[dict[str, Any]]:
     return faults
 
 
-def draw_schedule(options: SoakOptions, horizon_s: float) -> list[dict[str, Any]]:
-    """Faults until `horizon_s` (world time): templates drawn at random (seeded), one after another."""
-    rng = np.random.default_rng(options.seed)
+def draw_schedule(options: SoakOptions, horizon_s: float, world_index: int = 0) -> list[dict[str, Any]]:
+    """Faults until `horizon_s` (world time): templates drawn at random (seeded by the soak's seed and the
+    world's index), one after another."""
+    rng = np.random.default_rng([options.seed, world_index])
     templates = {name: _template(name) for name in options.faults}
     names = sorted(templates)
     faults: list[dict[str, Any]] = []
@@ -306,8 +307,9 @@ def _metrics(runtime: CompanionRuntime) -> dict[str, Any]:
     return {key: mission.get(key) for key in ("min_duct_wall_distance_m", "peak_force_n")}
 
 
-async def fly_cycle(index: int, name: str, ctx: CycleContext) -> dict[str, Any]:
-    """One mission in a fresh runtime; returns its record."""
+async def fly_cycle(index: int, name: str, ctx: CycleContext) -> tuple[dict[str, Any], bool]:
+    """One mission in a fresh runtime; returns its record, and whether a stop signal (Ctrl-C, SIGTERM) ended
+    it, which ends the soak."""
     mission, _ = ctx.missions[name]
     started = time.monotonic()
     runtime = CompanionRuntime(ctx.config, mission, notifier=ctx.notifier)
@@ -324,7 +326,7 @@ async def fly_cycle(index: int, name: str, ctx: CycleContext) -> dict[str, Any]:
     supervisor = runtime.failsafe.supervisor
     w0, w1 = started - ctx.world.started_s, ended - ctx.world.started_s
     hit = [f"{f['template']}:{f['kind']}" for f in ctx.faults if w0 <= f["at_s"] < w1]
-    return {
+    record = {
         "index": index,
         "mission": name,
         "world_start_s": round(w0, 2),
@@ -344,8 +346,10 @@ async def fly_cycle(index: int, name: str, ctx: CycleContext) -> dict[str, Any]:
         "events": [[round(t, 2), text] for t, text in runtime.report.events if "fault" in text or "stop" in text],
         "watchdog_pings": runtime.watchdog.ping_count,
         "event_loop_stalls": runtime.watchdog.event_loop_stalls,
+        "took_off": any("takeoff done" in text for _, text in runtime.report.events),
         **_metrics(runtime),
     }
+    return record, runtime.health.counters.sigterm
 
 
 # --- the soak ----------------------------------------------------------------------------------------
@@ -370,67 +374,86 @@ def run_soak(options: SoakOptions) -> dict[str, Any]:
     """Run the soak; write `soak.json` under `options.out_dir` and return the report."""
     out = options.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    missions = _write_missions(out)
-    faults = draw_schedule(options, options.duration_s + CYCLE_TIMEOUT_S)
-    schedule = schedule_file(faults, out / "faults.yaml")
-    windows = [(f["at_s"], f["at_s"] + f["duration_s"]) for f in faults if f["kind"] == "nmpc_failure"]
-    offboard = options.offboard_port or _free_udp_port()
-    gcs = options.gcs_port or _free_udp_port()
-    wall_mission = missions["soak-contact"][1]
-    with sitl_world(offboard, gcs, options.seed, faults=str(schedule), mission_path=wall_mission) as world:
-        report = asyncio.run(_soak(options, world, missions, faults, windows))
-    report["faults_injected"] = _faults_summary(faults, report["duration_s"] + report["world_offset_s"])
+    report = asyncio.run(_soak(options, _write_missions(out)))
     path = out / "soak.json"
     path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     log.info("soak report written: %s", path)
     return report
 
 
-async def _soak(
-    options: SoakOptions,
-    world: SitlWorldHandle,
-    missions: dict[str, tuple[Mission, Path]],
-    faults: list[dict[str, Any]],
-    windows: list[tuple[float, float]],
-) -> dict[str, Any]:
+@dataclass
+class _WorldRun:
+    """One SITL world of the soak, with the faults drawn for it."""
+
+    index: int
+    faults: list[dict[str, Any]]
+    started_s: float = 0.0
+    ended_s: float = 0.0
+
+
+async def _soak(options: SoakOptions, missions: dict[str, tuple[Mission, Path]]) -> dict[str, Any]:
+    """Cycles until the time is up. A cycle that never took off (the failsafe refused it on the ground, e.g.
+    a landing in place left the ducts inside d_safe of the wall) ends its world: the operator carries the
+    robot back to its pad, i.e. a new world (with faults drawn afresh) is started for the next cycle."""
     if options.trace_malloc:
         tracemalloc.start(1)
     notify = NotifyRecorder()
     notifier = Notifier(notify.path, watchdog_timeout_s=options.watchdog_timeout_s)
     base = options.base if options.base is not None else RuntimeConfig(kind="companion_config", schema_version=1)
-    ctx = CycleContext(world, missions, runtime_config(world.endpoints, options.out_dir / "runs", base), notifier,
-                       windows, faults)  # fmt: skip
-    servo_spec = load_robot_description(ctx.config.robot_description).servo
     samples = Samples()
     samples.take(-1)
     cycles: list[dict[str, Any]] = []
     leaked: list[list[str]] = []
+    worlds: list[_WorldRun] = []
     snapshots: list[tracemalloc.Snapshot] = []
-    index = 0
-    sampler = asyncio.create_task(_sample(samples, options.sample_period_s, lambda: index), name="soak-sampler")
+    sampler = asyncio.create_task(_sample(samples, options.sample_period_s, lambda: len(cycles)), name="soak-sampler")
     own = {asyncio.current_task(), sampler}
+    stopped = False
     try:
-        while time.monotonic() - world.started_s < options.duration_s:
-            name = options.cycles[index % len(options.cycles)]
-            if index > 0:
-                await _reboot_servos(world, ctx.config, servo_spec)
-            record = await fly_cycle(index, name, ctx)
-            left = sorted(t.get_name() for t in asyncio.all_tasks() if t not in own)
-            record["leaked_tasks"] = left
-            leaked.append(left)
-            record.update({k: v for k, v in samples.take(index).items() if k != "cycle"})
-            cycles.append(record)
-            log.info("soak: cycle %d %s: %s, failsafe %s", index, name, record["outcome"], record["failsafe"]["fired"])
-            if options.trace_malloc:
-                snapshots.append(tracemalloc.take_snapshot())
-            index += 1
+        while not stopped and time.monotonic() - samples.t0 < options.duration_s:
+            left_s = options.duration_s - (time.monotonic() - samples.t0)
+            run = _WorldRun(len(worlds), draw_schedule(options, left_s + CYCLE_TIMEOUT_S, world_index=len(worlds)))
+            worlds.append(run)
+            schedule = schedule_file(run.faults, options.out_dir / f"faults-{run.index}.yaml")
+            windows = [(f["at_s"], f["at_s"] + f["duration_s"]) for f in run.faults if f["kind"] == "nmpc_failure"]
+            ports = (options.offboard_port or _free_udp_port(), options.gcs_port or _free_udp_port())
+            seed = options.seed + 1000 * run.index
+            with sitl_world(*ports, seed, faults=str(schedule), mission_path=missions["soak-contact"][1]) as world:
+                run.started_s = world.started_s
+                config = runtime_config(world.endpoints, options.out_dir / "runs", base)
+                ctx = CycleContext(world, missions, config, notifier, windows, run.faults)
+                servo_spec = load_robot_description(config.robot_description).servo
+                first = True
+                while time.monotonic() - samples.t0 < options.duration_s:
+                    index = len(cycles)
+                    name = options.cycles[index % len(options.cycles)]
+                    if not first:
+                        await _reboot_servos(world, config, servo_spec)
+                    first = False
+                    record, stopped = await fly_cycle(index, name, ctx)
+                    record["world"] = run.index
+                    remaining = sorted(t.get_name() for t in asyncio.all_tasks() if t not in own)
+                    record["leaked_tasks"] = remaining
+                    leaked.append(remaining)
+                    record.update({k: v for k, v in samples.take(index).items() if k != "cycle"})
+                    cycles.append(record)
+                    log.info("soak: cycle %d %s: %s, failsafe %s", index, name, record["outcome"],
+                             record["failsafe"]["fired"])  # fmt: skip
+                    if options.trace_malloc:
+                        snapshots.append(tracemalloc.take_snapshot())
+                    if stopped or not record["took_off"]:
+                        break
+                run.ended_s = time.monotonic()
     finally:
         sampler.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await sampler
         notifier.close()
         notify.close()
-    report = _summary(options, world, cycles, samples, leaked, notify.watchdog_report(options.watchdog_timeout_s))
+    report = _summary(options, cycles, samples, leaked, notify.watchdog_report(options.watchdog_timeout_s))
+    report["stopped_by_operator"] = stopped
+    report["worlds"] = len(worlds)
+    report["faults_injected"] = _faults_summary(worlds)
     report["tracemalloc_top"] = _malloc_top(snapshots) if options.trace_malloc else None
     if options.trace_malloc:
         tracemalloc.stop()
@@ -451,7 +474,6 @@ def _malloc_top(snapshots: list[tracemalloc.Snapshot], n: int = 10) -> list[str]
 
 def _summary(
     options: SoakOptions,
-    world: SitlWorldHandle,
     cycles: list[dict[str, Any]],
     samples: Samples,
     leaked: list[list[str]],
@@ -477,7 +499,6 @@ def _summary(
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
         "seed": options.seed,
         "duration_s": round(time.monotonic() - samples.t0, 1),
-        "world_offset_s": round(samples.t0 - world.started_s, 2),
         "cycles_flown": len(cycles),
         "cycles": cycles,
         "failsafes": {
@@ -522,8 +543,9 @@ def _slope_per_hour(t_s: list[float], values: list[float]) -> float | None:
     return round(float(slope) * 3600.0, 2) if math.isfinite(slope) else None
 
 
-def _faults_summary(faults: list[dict[str, Any]], until_s: float) -> dict[str, Any]:
-    injected = [f for f in faults if f["at_s"] < until_s]
+def _faults_summary(worlds: list[_WorldRun]) -> dict[str, Any]:
+    """The faults whose time came while their world ran."""
+    injected = [{**f, "world": w.index} for w in worlds for f in w.faults if w.started_s + f["at_s"] < w.ended_s]
     by_kind: dict[str, int] = {}
     for f in injected:
         by_kind[f["kind"]] = by_kind.get(f["kind"], 0) + 1
