@@ -52,6 +52,11 @@ FORCE_MODE_PRESS_DEPTH_M = 0.02
 # starts; a tool that only passes through it at speed would hit the wall faster than the creep speed.
 STANDOFF_TOLERANCE_M = 0.01
 STANDOFF_SETTLE_S = 0.5
+# approach_wall: a contact felt with the tool farther than this from the known wall is not the wall (the
+# tool's inertia when the arm swings, a knock): taken for it, the contact step pressed from 0.2 m away and
+# struck the wall at speed (SITL, inspection). A wall that is nearer than its known pose by more than
+# this is felt as rising force instead, which the force limit guards (m).
+CONTACT_MAX_GAP_M = 0.03
 
 
 class FcRequest(enum.Enum):
@@ -111,6 +116,8 @@ class MissionRunner:
         self._step_started_s: float | None = None
         self._phase = "start"
         self._phase_s = 0.0
+        self._far_contact_seen = False
+        """approach_wall: a contact far from the known wall has been reported once in this step."""
         self._last_request: dict[FcRequest, float] = {}
         self._streaming_since_s: float | None = None
         self._abort_reason: str | None = None
@@ -298,8 +305,13 @@ class MissionRunner:
         if self._phase == "start":
             self._set_target(obs.t_s, surface + p.standoff_m * self.normal)
             self._phase, self._phase_s = "standoff", obs.t_s
-        if obs.in_contact:
+            self._far_contact_seen = False
+        gap_m = float(np.dot(obs.ee_position_m - surface, self.normal))  # the tool's distance to the wall
+        if obs.in_contact and gap_m <= CONTACT_MAX_GAP_M:
             return True
+        if obs.in_contact and not self._far_contact_seen:
+            self._far_contact_seen = True
+            self._event(obs.t_s, f"contact felt {gap_m:.2f} m from the known wall: not the wall, approach goes on")
         if self._phase == "standoff":
             assert self._target_m is not None
             if np.linalg.norm(obs.ee_position_m - self._target_m) > STANDOFF_TOLERANCE_M:
