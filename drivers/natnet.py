@@ -25,11 +25,11 @@ Motive's software timestamp stands in for both stamps, and capture times are the
 server-side latency too.
 
 Outlier rejection (`RigidBodyTracker`): out-of-order frames, missing body, "not tracked" frames, non-finite
-or non-unit poses, position steps larger than `max_step_m + max_speed_mps * dt`, and identity swaps (after
-a jump, another body sits where ours was, within `swap_radius_m + swap_speed_mps * dt`; or another body
-coincides with ours). A jump that persists
-consistently for `reacquire_frames` frames is accepted as the new track (logged), so one bad reference
-sample cannot lock the driver out forever; a persisting swap is never accepted.
+or non-unit poses, position steps larger than `max_step_m + max_speed_mps * dt`, and identity swaps (ours
+moved away and another body sits where ours was, within `swap_radius_m + swap_speed_mps * dt`; or another
+body coincides with ours). A jump that persists consistently for `reacquire_frames` frames is accepted as
+the new track (logged), so one bad reference sample cannot lock the driver out forever; a persisting swap
+is never accepted.
 
 Watchdog: `latest(max_age_s)` **raises** `StaleDataError` when there is no accepted sample or the newest is
 older than `max_age_s` (capture time to now, so latency counts): a stale pose is a fault the caller must

@@ -321,12 +321,12 @@ class FlightResult:
         return t
 
     def touched_s(self) -> float:
-        """When the companion first detected contact (its detector's hysteresis, close to the world's
-        first_contact clock; the raw force also rises when the arm swings the tool)."""
-        rec = self.recording
-        touching = np.flatnonzero(rec.column("plan", "in_contact") > 0.5)
-        assert touching.size, self.describe()
-        return float(rec.time("plan")[touching[0]])
+        """When the approach ended on the wall (the mission runner's "approach_wall done", which needs a
+        contact within 3 cm of the known wall): close to the world's first_contact clock. The core's own
+        contact flag can flip earlier on the tool's inertia, far from the wall."""
+        t = self.event_time("approach_wall done")
+        assert t is not None, self.describe()
+        return t
 
     def hover_fault_s(self) -> float:
         return self.armed_s() + HOVER_FAULT_AT_S
@@ -940,7 +940,7 @@ def test_sigkill(fleet: Fleet) -> None:
 @pytest.mark.xfail(
     strict=True,
     reason="measured: the autopilot's hold on GNSS (vision gone) sways ~0.1 m "
-    "and brings the ducts to about 0.15 m of the wall within 4 s of the kill",
+    "and brings the ducts to 0.10-0.15 m of the wall within 4 s of the kill",
 )
 def test_sigkill_keeps_d_safe(fleet: Fleet) -> None:
     """The matrix's promise for a dead companion: duct-wall distance >= d_safe under the autopilot alone."""
