@@ -51,7 +51,7 @@ import yaml
 from companion.flightlog import schemas
 from companion.flightlog.reader import LogContents, decode_log, read_flight_log
 from companion.robot.description import load_robot_description
-from companion.runtime.sitl_session import die_with_parent
+from companion.runtime.sitl_session import die_with_parent, free_udp_port
 from companion.safety import FailsafeConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -135,12 +135,6 @@ USES = {"force_error": "force_saturated", "sigkill_keeps_d_safe": "sigkill"}
 
 
 # --- helpers the harness runs in its processes ----------------------------------------------------------
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _stop(process: subprocess.Popen[Any], first: int = signal.SIGTERM) -> None:
@@ -371,7 +365,7 @@ def fly(name: str, flight: Flight, folder: Path, stop: threading.Event) -> Fligh
     if flight.sigkill:
         return _fly_and_kill(name, flight, folder, stop)
     folder.mkdir(parents=True, exist_ok=True)
-    offboard, gcs_port = _free_udp_port(), _free_udp_port()
+    offboard, gcs_port = free_udp_port(), free_udp_port()
     command = [str(COMPANION), "-v", "sitl", "--mission", str(MISSIONS / f"{flight.mission}.yaml"),
                "--config", str(_config_file(folder, flight)), "--out", str(folder / "runs"),
                "--offboard-port", str(offboard), "--gcs-port", str(gcs_port)]  # fmt: skip
@@ -406,7 +400,7 @@ def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event
     from companion.runtime.sitl_session import runtime_config
 
     folder.mkdir(parents=True, exist_ok=True)
-    offboard, gcs_port = _free_udp_port(), _free_udp_port()
+    offboard, gcs_port = free_udp_port(), free_udp_port()
     mission = MISSIONS / f"{flight.mission}.yaml"
     endpoints_file = folder / "endpoints.json"
     start = time.monotonic()
@@ -654,6 +648,15 @@ def assert_lands_and_disarms(r: FlightResult, after_s: float, within_s: float) -
     return landed
 
 
+def assert_lands_where_it_was(r: FlightResult, t_s: float) -> None:
+    """Lands and disarms within 15 s of `t_s`, less than 0.25 m (horizontally) from where it was then."""
+    landed = assert_lands_and_disarms(r, t_s, within_s=15.0)
+    tt, p, _, _ = truth(r)
+    before = p[np.searchsorted(tt, t_s) - 1]
+    end = p[np.searchsorted(tt, landed) - 1]
+    assert np.linalg.norm((end - before)[:2]) < 0.25, (before, end, r.describe())
+
+
 # --- the rows -----------------------------------------------------------------------------------------
 
 
@@ -678,13 +681,9 @@ def test_pose_jump(fleet: Fleet) -> None:
     t, _ = assert_fired(r, "pose_jump", r.hover_fault_s())
     assert_setpoints_stop(r, t)
     assert r.event_time("-> AUTO_LOITER", t) is not None, r.describe()
-    landed = assert_lands_and_disarms(r, t, within_s=15.0)
     # The vehicle holds and lands where it was, on the autopilot's own estimate: it does not follow the
     # swapped pose (0.6 m to the side) it was fed for 0.5 s. The log's pose after the swap ended is true.
-    tt, p, _, _ = truth(r)
-    before = p[np.searchsorted(tt, t) - 1]
-    end = p[np.searchsorted(tt, landed) - 1]
-    assert np.linalg.norm((end - before)[:2]) < 0.25, (before, end, r.describe())
+    assert_lands_where_it_was(r, t)
 
 
 def test_body_swap(fleet: Fleet) -> None:
@@ -695,11 +694,7 @@ def test_body_swap(fleet: Fleet) -> None:
     t, _ = assert_fired(r, "body_swap", r.hover_fault_s())
     assert_setpoints_stop(r, t)
     assert r.event_time("-> AUTO_LOITER", t) is not None, r.describe()
-    landed = assert_lands_and_disarms(r, t, within_s=15.0)
-    tt, p, _, _ = truth(r)  # it does not fly to the reference body (2 m away): it lands where it was
-    before = p[np.searchsorted(tt, t) - 1]
-    end = p[np.searchsorted(tt, landed) - 1]
-    assert np.linalg.norm((end - before)[:2]) < 0.25, (before, end, r.describe())
+    assert_lands_where_it_was(r, t)  # it does not fly to the reference body (2 m away)
 
 
 def test_fc_heartbeat_lost(fleet: Fleet) -> None:

@@ -12,7 +12,6 @@ import itertools
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,6 +28,7 @@ from dynamixel_sdk import COMM_RX_TIMEOUT, COMM_SUCCESS, PacketHandler, PortHand
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.geometry import quat_to_rpy
+from companion.runtime.sitl_session import free_udp_port
 from drivers import dynamixel_protocol as dxl
 from drivers.ati_netcan_codec import encode_sg_request, parse_sg_pair
 from drivers.mavlink import MavlinkCodec
@@ -525,12 +525,6 @@ def test_sitl_up_refuses_a_bad_schedule_before_starting(tmp_path: Path, capsys: 
     assert f"{bad}:4: faults.0.at_s: required field is missing" in capsys.readouterr().err
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_sitl_up_runs_a_schedule_file(tmp_path: Path) -> None:
     """The command as the harness runs it: a separate process, its INFO log showing each transition."""
     faults = tmp_path / "faults.yaml"
@@ -540,7 +534,7 @@ def test_sitl_up_runs_a_schedule_file(tmp_path: Path) -> None:
     endpoints, log_file = tmp_path / "endpoints.json", tmp_path / "world.log"
     command = [
         sys.executable, "-m", "sitl.cli", "-v", "up", "--faults", str(faults), "--endpoints", str(endpoints),
-        "--offboard-port", str(_free_udp_port()), "--gcs-port", str(_free_udp_port()),
+        "--offboard-port", str(free_udp_port()), "--gcs-port", str(free_udp_port()),
     ]  # fmt: skip
     with open(log_file, "w", encoding="utf-8") as log:
         process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log, cwd=Path(__file__).parents[1])

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ from mcap.reader import make_reader
 from companion.flightlog import schemas
 from companion.flightlog.cli import plot_main
 from companion.mission.schema import load_mission
-from companion.runtime.sitl_session import SitlFlight, fly_mission
+from companion.runtime.sitl_session import SitlFlight, fly_mission, free_udp_port
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "mission_scripts" / "sitl-demo.yaml"
@@ -36,17 +35,11 @@ CHANNELS = {
 }  # fmt: skip
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def demo_flight(tmp_path_factory: pytest.TempPathFactory) -> SitlFlight:
     mission, _ = load_mission(DEMO)
     out = tmp_path_factory.mktemp("sitl-demo")
-    return fly_mission(mission, DEMO, out, offboard_port=_free_udp_port(), gcs_port=_free_udp_port())
+    return fly_mission(mission, DEMO, out, offboard_port=free_udp_port(), gcs_port=free_udp_port())
 
 
 def _within(wire: float | None, lockstep: float | None, floor: float) -> bool:

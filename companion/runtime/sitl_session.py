@@ -15,6 +15,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -77,6 +78,13 @@ def runtime_config(endpoints: dict[str, Any], log_dir: Path, base: RuntimeConfig
     )  # fmt: skip
     flight_log = base.flight_log.model_copy(update={"source": "sitl"})
     return base.model_copy(update={"links": links, "log_dir": log_dir, "flight_log": flight_log})
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing holds now (for a world's MAVLink ports)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 class SitlWorldHandle(NamedTuple):

@@ -49,6 +49,7 @@ from companion.runtime.sitl_session import (
     CompanionFaults,
     SitlWorldHandle,
     fault_schedule_path,
+    free_udp_port,
     inject_nmpc_failures,
     runtime_config,
     sitl_world,
@@ -355,12 +356,6 @@ async def fly_cycle(index: int, name: str, ctx: CycleContext) -> tuple[dict[str,
 # --- the soak ----------------------------------------------------------------------------------------
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _write_missions(folder: Path) -> dict[str, tuple[Mission, Path]]:
     missions = {}
     for name, data in CYCLE_MISSIONS.items():
@@ -416,7 +411,7 @@ async def _soak(options: SoakOptions, missions: dict[str, tuple[Mission, Path]])
             worlds.append(run)
             schedule = schedule_file(run.faults, options.out_dir / f"faults-{run.index}.yaml")
             windows = [(f["at_s"], f["at_s"] + f["duration_s"]) for f in run.faults if f["kind"] == "nmpc_failure"]
-            ports = (options.offboard_port or _free_udp_port(), options.gcs_port or _free_udp_port())
+            ports = (options.offboard_port or free_udp_port(), options.gcs_port or free_udp_port())
             seed = options.seed + 1000 * run.index
             with sitl_world(*ports, seed, faults=str(schedule), mission_path=missions["soak-contact"][1]) as world:
                 run.started_s = world.started_s
