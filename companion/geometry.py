@@ -7,10 +7,12 @@ Euler angles are the paper's Phi = (roll, pitch, yaw), R = Rz(yaw) Ry(pitch) Rx(
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 IDENTITY_WXYZ = np.array([1.0, 0.0, 0.0, 0.0])
+_CONJUGATE_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -27,7 +29,7 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
+    return q * _CONJUGATE_SIGNS
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -59,23 +61,31 @@ def quat_world_z_in_body(q: np.ndarray) -> np.ndarray:
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion with w >= 0 (Shepperd's method, stable for every rotation)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R).tolist()
+    return np.array(quat_from_matrix_rows(*np.asarray(R).tolist()))
+
+
+def quat_from_matrix_rows(
+    row0: Sequence[float], row1: Sequence[float], row2: Sequence[float]
+) -> tuple[float, float, float, float]:
+    """`matrix_to_quat` on the rows of R as Python floats, for callers at a control loop's full rate."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = row0, row1, row2
     trace = r00 + r11 + r22
     if trace > 0.0:
         s = 2.0 * math.sqrt(1.0 + trace)
-        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
     elif r00 > r11 and r00 > r22:
         s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
     elif r11 > r22:
         s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
     else:
         s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
-    norm = math.sqrt(sum(c * c for c in q))
-    sign = 1.0 if q[0] >= 0.0 else -1.0
-    return np.array([sign * c / norm for c in q])
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        norm = -norm
+    return (w / norm, x / norm, y / norm, z / norm)
 
 
 def quat_from_rotation_vector(v: np.ndarray) -> np.ndarray:
@@ -90,13 +100,12 @@ def quat_from_rotation_vector(v: np.ndarray) -> np.ndarray:
 
 def quat_to_rotation_vector(q: np.ndarray) -> np.ndarray:
     """log: the rotation vector (shortest way round) of a unit quaternion."""
-    if q[0] < 0.0:
-        q = -q
-    vec = q[1:]
-    s = math.sqrt(float(vec @ vec))
-    if s < 1e-12:
-        return 2.0 * vec
-    return (2.0 * math.atan2(s, q[0]) / s) * vec
+    w, x, y, z = q.tolist()
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
+    return np.array([scale * x, scale * y, scale * z])
 
 
 def quat_to_rpy(q: np.ndarray) -> np.ndarray:

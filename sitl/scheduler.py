@@ -57,20 +57,26 @@ class MultiRateScheduler:
         next task is due, so the physics can run those steps without coming back to Python.
         """
         end_tick = round(t_end_s / self.dt_s)
-        tasks = self._tasks
+        tasks, dt = self._tasks, self.dt_s
         next_tick = min((task.next_tick for task in tasks), default=end_tick)
-        while self.tick < end_tick:
-            if self.tick >= next_tick:
-                t = self.tick * self.dt_s
+        tick = self.tick
+        while tick < end_tick:
+            if tick >= next_tick:
+                t = tick * dt
+                next_tick = end_tick
                 for task in tasks:
-                    if task.next_tick <= self.tick:
+                    if task.next_tick <= tick:
                         task.callback(t)
                         task.runs += 1
-                        task.next_tick = self._tick_at(task.phase_s + task.runs * task.period_s)
-                next_tick = min(task.next_tick for task in tasks)
-            steps = max(1, min(next_tick, end_tick) - self.tick)
+                        # _tick_at inlined: this loop runs some 2,000 times per simulated second.
+                        due = math.ceil((task.phase_s + task.runs * task.period_s - _EPS_S) / dt)
+                        task.next_tick = due if due > tick else tick
+                    if task.next_tick < next_tick:
+                        next_tick = task.next_tick
+            steps = max(1, min(next_tick, end_tick) - tick)
             physics(steps)
-            self.tick += steps
+            tick += steps
+            self.tick = tick
 
     def runs(self) -> dict[str, int]:
         return {task.name: task.runs for task in self._tasks}

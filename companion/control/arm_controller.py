@@ -43,6 +43,7 @@ class ArmController:
         w, zeta = self.config.bandwidth_radps, self.config.damping_ratio
         self.kp_nm_per_rad = joint_inertia * w * w
         self.kd_nm_s_per_rad = joint_inertia * 2.0 * zeta * w
+        self._kp, self._kd = self.kp_nm_per_rad.tolist(), self.kd_nm_s_per_rad.tolist()
 
     def step(self, reference: JointReference, joints: JointState, platform: PlatformMotion) -> ServoCommand:
         """Goal currents for the reference, given the measured joints and platform motion."""
@@ -50,11 +51,16 @@ class ArmController:
             u_ff = self.model.joint_torques(platform, joints.q_rad, reference.qdot_radps, reference.qddot_radps2)
         else:
             u_ff = np.zeros(4)
-        u_fb = self.kp_nm_per_rad * (reference.q_rad - joints.q_rad) + self.kd_nm_s_per_rad * (
-            reference.qdot_radps - joints.qdot_radps
-        )
-        torque = u_ff + u_fb
-        current = torque / self.torque_constant_nm_per_a
-        saturated = np.abs(current) > self.current_limit_a
-        current = np.minimum(np.maximum(current, -self.current_limit_a), self.current_limit_a)
+        # Per joint on Python floats: numpy's per-call overhead on 4-vectors exceeds the arithmetic, and
+        # this runs at the servo bus rate.
+        k_t, limit = self.torque_constant_nm_per_a, self.current_limit_a
+        current_list, saturated_list = [], []
+        for kp, kd, q_ref, q, qd_ref, qd, ff in zip(
+            self._kp, self._kd, reference.q_rad.tolist(), joints.q_rad.tolist(),
+            reference.qdot_radps.tolist(), joints.qdot_radps.tolist(), u_ff.tolist(), strict=True,
+        ):  # fmt: skip
+            i = (ff + (kp * (q_ref - q) + kd * (qd_ref - qd))) / k_t  # as u_ff + u_fb, to the last bit
+            saturated_list.append(abs(i) > limit)
+            current_list.append(min(limit, max(-limit, i)))
+        current, saturated = np.array(current_list), np.array(saturated_list)
         return ServoCommand(current, current * self.torque_constant_nm_per_a, u_ff, saturated)

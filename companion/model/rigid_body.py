@@ -82,6 +82,7 @@ class RobotModel:
         self._q_buf = np.zeros(self.model.nq)
         self._v_buf = np.zeros(self.model.nv)
         self._a_buf = np.zeros(self.model.nv)
+        self._platform_in_buffers: PlatformMotion | None = None
 
     @staticmethod
     def _build(robot: RobotDescription) -> pin.Model:
@@ -202,18 +203,22 @@ class RobotModel:
     def _rnea(
         self, platform: PlatformMotion, q_rad: np.ndarray, qdot_radps: np.ndarray, qddot_radps2: np.ndarray
     ) -> np.ndarray:
-        R = platform.rotation
         config, v, a = self._q_buf, self._v_buf, self._a_buf
-        config[0:3] = platform.position_m
-        config[3:7] = pin.Quaternion(R).coeffs()
+        if platform is not self._platform_in_buffers:
+            # The platform part changes with the flight controller's telemetry, less often than the arm
+            # loop asks (PlatformMotion is immutable and made anew for each new measurement).
+            self._platform_in_buffers = platform
+            R = platform.rotation
+            config[0:3] = platform.position_m
+            config[3:7] = pin.Quaternion(R).coeffs()
+            omega = platform.angular_velocity_body_radps
+            v[0:3] = platform.velocity_mps @ R  # R^T v_world: Pinocchio's free-flyer velocity is the body twist
+            v[3:6] = omega
+            # d/dt (R^T v_world) = R^T a_world - omega x v_body: Pinocchio wants the body-coordinate derivative.
+            a[0:3] = platform.acceleration_mps2 @ R - cross3(omega, v[0:3])
+            a[3:6] = platform.angular_acceleration_body_radps2
         config[7:] = q_rad
-        omega = platform.angular_velocity_body_radps
-        v[0:3] = platform.velocity_mps @ R  # R^T v_world: Pinocchio's free-flyer velocity is the body twist
-        v[3:6] = omega
         v[6:] = qdot_radps
-        # d/dt (R^T v_world) = R^T a_world - omega x v_body: Pinocchio wants the body-coordinate derivative.
-        a[0:3] = platform.acceleration_mps2 @ R - cross3(omega, v[0:3])
-        a[3:6] = platform.angular_acceleration_body_radps2
         a[6:] = qddot_radps2
         return pin.rnea(self.model, self.data, config, v, a)
 

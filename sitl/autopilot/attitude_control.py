@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from companion.geometry import matrix_to_quat
+from companion.geometry import quat_from_matrix_rows
 from sitl.autopilot.params import AutopilotParams
 
 
@@ -28,7 +28,7 @@ def attitude_from_thrust(thrust_world: np.ndarray, yaw_rad: float) -> np.ndarray
         xx, xy, xz, n = cy, sy, 0.0, 1.0
     xx, xy, xz = xx / n, xy / n, xz / n
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return matrix_to_quat(np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]]))
+    return np.array(quat_from_matrix_rows((xx, yx, zx), (xy, yy, zy), (xz, yz, zz)))
 
 
 Quat = tuple[float, float, float, float]

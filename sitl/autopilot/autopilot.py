@@ -291,7 +291,7 @@ class Autopilot:
         torque = self.rate_control.update(dt, rate_sp, est.body_rate, integrate=not self.state.landed)
         # The collective along the body z axis: the thrust vector projected on the present attitude.
         collective = float(out.thrust_world @ quat_z_axis(est.quat))
-        u = np.array([max(collective, 0.0), torque[0], torque[1], torque[2]])
+        u = np.array([max(collective, 0.0), *torque.tolist()])
         self.rotor_speed_cmd = self.mixer.rotor_speeds_radps(self.mixer.allocate(u))
         return self.rotor_speed_cmd
 

@@ -31,6 +31,7 @@ from companion.geometry import (
     quat_to_rpy,
     wrap_angle,
 )
+from sitl.autopilot.state_history import StateHistory
 
 # History kept for delayed fixes: longer than any mocap or GNSS latency the world is configured with.
 # A fix older than the history cannot be fused; it is counted and dropped.
@@ -107,6 +108,7 @@ class Estimator:
         self, gravity_m_s2: float, position_m: np.ndarray | None = None, quaternion_wxyz: np.ndarray | None = None
     ) -> None:
         self.gravity = np.array([0.0, 0.0, -gravity_m_s2])
+        self._gravity = (0.0, 0.0, -gravity_m_s2)
         self.position = np.zeros(3) if position_m is None else np.asarray(position_m, float).copy()
         self.velocity = np.zeros(3)
         self.quat = IDENTITY_WXYZ.copy() if quaternion_wxyz is None else np.asarray(quaternion_wxyz, float).copy()
@@ -118,7 +120,7 @@ class Estimator:
         """Time of the last IMU sample; None before the first."""
         self._last_position_fix_s = -math.inf
         self._last_attitude_fix_s = -math.inf
-        self._history: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._history = StateHistory()
         self.rejected_stale_fixes = 0
 
     # --- prediction -----------------------------------------------------------------------------------
@@ -137,7 +139,7 @@ class Estimator:
         if not self.attitude_aided:
             self._gravity_tilt_correction(accel_mps2, dt)
         if dt == 0.0:
-            self._history.append((t_s, self.position, self.velocity, self.quat))
+            self._history.append(t_s, self.position, self.velocity, self.quat)
             return
         # Attitude: q <- q * exp(omega dt), normalised.
         w, x, y, z = self.quat.tolist()
@@ -156,15 +158,17 @@ class Estimator:
         self.quat = np.array([w, x, y, z])
         # Specific force to the world frame, gravity added, bias removed.
         fx, fy, fz = accel_mps2.tolist()
-        ax = (1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - w * z) * fy + 2 * (x * z + w * y) * fz
-        ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz
-        az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz
-        self.acceleration = np.array([ax, ay, az]) + self.gravity - self.accel_bias_world
-        self.position = self.position + (self.velocity + (0.5 * dt) * self.acceleration) * dt
-        self.velocity = self.velocity + self.acceleration * dt
-        self._history.append((t_s, self.position, self.velocity, self.quat))
-        if self._history[0][0] < t_s - HISTORY_S:
-            self._history.pop(0)
+        bx, by, bz = self.accel_bias_world.tolist()
+        gx, gy, gz = self._gravity
+        ax = (1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - w * z) * fy + 2 * (x * z + w * y) * fz + gx - bx
+        ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz + gy - by
+        az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz + gz - bz
+        (px, py, pz), (vx, vy, vz), h = self.position.tolist(), self.velocity.tolist(), 0.5 * dt
+        self.acceleration = np.array([ax, ay, az])
+        self.position = np.array([px + (vx + h * ax) * dt, py + (vy + h * ay) * dt, pz + (vz + h * az) * dt])
+        self.velocity = np.array([vx + ax * dt, vy + ay * dt, vz + az * dt])
+        self._history.append(t_s, self.position, self.velocity, self.quat)
+        self._history.drop_before(t_s - HISTORY_S)
 
     def _gravity_tilt_correction(self, accel_mps2: np.ndarray, dt: float) -> None:
         norm = float(np.linalg.norm(accel_mps2))
@@ -182,17 +186,8 @@ class Estimator:
     # --- corrections -----------------------------------------------------------------------------------
 
     def _state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Buffered estimate at `t_s`: the last IMU sample not after it, moved on by its velocity to `t_s`
-        (fixes and IMU samples are not on the same time grid). None if `t_s` predates the history.
-
-        Fixes arrive in capture order, so entries older than this one are dropped: no later fix needs them.
-        """
-        for k in range(len(self._history) - 1, -1, -1):
-            t, p, v, q = self._history[k]
-            if t <= t_s + 1e-9:
-                del self._history[:k]
-                return p + v * (t_s - t), v, q
-        return None
+        """Buffered (position, velocity, quaternion) at `t_s`; None if `t_s` predates the history."""
+        return self._history.state_at(t_s)
 
     def fuse_position(self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask()) -> bool:
         """Fuse a delayed position fix; False if it was too old to fuse."""
@@ -250,16 +245,12 @@ class Estimator:
         dp, dv, da = k_p * error, k_v * error, k_b * error
         self.accel_bias_world = self.accel_bias_world - da
 
-        def carried(t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            # Made at the capture time, the correction has since moved a sample taken tau later by
-            # dv tau + da tau^2 / 2 and its velocity by da tau (exact: the prediction integrates a
-            # constant acceleration change exactly).
-            tau = t - capture_time_s
-            return p + dp + (dv + (0.5 * tau) * da) * tau, v + dv + da * tau
-
-        self._history = [(t, *carried(t, p, v), q) for t, p, v, q in self._history]
-        now = self.t_s if self.t_s is not None else capture_time_s
-        self.position, self.velocity = carried(now, self.position, self.velocity)
+        # The correction, made at the capture time, has since moved every later state: the buffered
+        # ones and the present one alike.
+        self._history.correct(capture_time_s, dp, dv, da)
+        tau = (self.t_s if self.t_s is not None else capture_time_s) - capture_time_s
+        self.position = self.position + dp + (dv + (0.5 * tau) * da) * tau
+        self.velocity = self.velocity + dv + da * tau
 
     def _correct_attitude(
         self, capture_time_s: float, past_quat: np.ndarray, quaternion_wxyz: np.ndarray, use_yaw: bool
@@ -304,4 +295,5 @@ class Estimator:
         self.velocity = np.zeros(3)
         self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
         self._last_position_fix_s = self._last_attitude_fix_s = t_s
-        self._history = [(self.t_s, self.position, self.velocity, self.quat)]
+        self._history.clear()
+        self._history.append(self.t_s, self.position, self.velocity, self.quat)

@@ -68,7 +68,8 @@ class Mixer:
         """Normalised rotor thrusts t in [idle, 1] for u_a = (u_alt, u_roll, u_pitch, u_yaw)."""
         lo, hi = self.idle_thrust, 1.0
         t = self.K_mix @ u
-        if lo <= t.min() and t.max() <= hi:
+        values = t.tolist()  # Python's min and max on 8 floats cost a fraction of numpy's reductions
+        if lo <= min(values) and max(values) <= hi:
             return t  # the usual case: nothing saturates
         collective = self.K_mix[:, 0] * u[0]
         roll_pitch = self.K_mix[:, 1:3] @ u[1:3]

@@ -41,14 +41,13 @@ class RateController:
                 for d, w, w0 in zip(self._rate_derivative, omega, self._last_rate, strict=True)
             ]
         self._last_rate = omega
-        error = [s - w for s, w in zip(rate_sp.tolist(), omega, strict=True)]
-        torque = [
-            kp * e + i - kd * dw
-            for kp, e, i, kd, dw in zip(self.kp, error, self.integral, self.kd, self._rate_derivative, strict=True)
-        ]
-        if integrate:
-            self.integral = [
-                min(lim, max(-lim, i + ki * e * dt_s))
-                for i, ki, e, lim in zip(self.integral, self.ki, error, self.integral_limit, strict=True)
-            ]
+        torque, integral = [], []
+        for sp, w, i, dw, kp, ki, kd, lim in zip(
+            rate_sp.tolist(), omega, self.integral, self._rate_derivative, self.kp, self.ki, self.kd,
+            self.integral_limit, strict=True,
+        ):  # fmt: skip
+            error = sp - w
+            torque.append(kp * error + i - kd * dw)
+            integral.append(min(lim, max(-lim, i + ki * error * dt_s)) if integrate else i)
+        self.integral = integral
         return np.array(torque)

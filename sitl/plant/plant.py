@@ -35,6 +35,7 @@ CONTACT_CHECK_DISTANCE_M = 0.05
 # MuJoCo's collision detection (skids on the floor) is switched off while the platform is this high:
 # the skids reach 0.32 m below the CoM, and the check costs a fifth of a physics step.
 FLOOR_CONTACT_HEIGHT_M = 0.8
+_CONTACT_FLAG = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
 
 
 @dataclass(frozen=True)
@@ -128,6 +129,8 @@ class Plant:
         self.contact_force_n = np.zeros(3)
         self.wall_effect_moment_nm = np.zeros(3)
         self._ee_velocity = np.zeros(6)
+        self._floor_contact_off = False
+        self._update_floor_contact()
 
     def _ids(self) -> None:
         m = self.model
@@ -138,6 +141,9 @@ class Plant:
         if rotor_actuators != list(range(N_ROTORS)):
             raise RuntimeError("the MJCF must declare the rotor actuators first, in rotor order")
         self.rotor_act = np.array([m.actuator_actadr[a] for a in rotor_actuators])
+        if self.rotor_act.tolist() != list(range(self.rotor_act[0], self.rotor_act[0] + N_ROTORS)):
+            raise RuntimeError("the rotor actuators' activations must be contiguous")
+        self._rotor_act_slice = slice(int(self.rotor_act[0]), int(self.rotor_act[0]) + N_ROTORS)
         self.servo_actuators = np.array([m.actuator(NAMES.servo_actuator(i)).id for i in range(N_JOINTS)])
         self.servo_act = np.array([m.actuator_actadr[a] for a in self.servo_actuators])
 
@@ -151,7 +157,7 @@ class Plant:
     @property
     def rotor_speed_radps(self) -> np.ndarray:
         """Actual rotor speeds, from the lagged thrusts (rad/s)."""
-        return np.sqrt(np.maximum(self.data.act[self.rotor_act], 0.0) / self._k_thrust)
+        return np.sqrt(np.maximum(self.data.act[self._rotor_act_slice], 0.0) / self._k_thrust)
 
     def command_servo_currents(self, current_a: np.ndarray) -> None:
         """Goal currents of the 4 servos (A); the servo model limits them."""
@@ -198,11 +204,14 @@ class Plant:
         return self.world.wall.signed_distance_m(self.data.site_xpos[self.ee_site]) <= CONTACT_CHECK_DISTANCE_M
 
     def _update_floor_contact(self) -> None:
-        flag = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        if self.data.qpos[2] > FLOOR_CONTACT_HEIGHT_M:
-            self.model.opt.disableflags |= flag
+        airborne = bool(self.data.qpos[2] > FLOOR_CONTACT_HEIGHT_M)
+        if airborne == self._floor_contact_off:
+            return
+        self._floor_contact_off = airborne
+        if airborne:
+            self.model.opt.disableflags |= _CONTACT_FLAG
         else:
-            self.model.opt.disableflags &= ~flag
+            self.model.opt.disableflags &= ~_CONTACT_FLAG
 
     def _apply_servo_currents(self) -> None:
         current = self.servos.limit_current(self._servo_current_cmd_a, self.data.qvel[6:10])
