@@ -58,6 +58,7 @@ from drivers.errors import DeviceError, DeviceTimeoutError, DriverError
 from drivers.mavlink_frames import (
     MAV_FRAME_LOCAL_FRD,
     MAV_FRAME_LOCAL_NED,
+    TYPE_MASK_POSITION_VELOCITY_ACCELERATION_YAW,
     TYPE_MASK_POSITION_VELOCITY_YAW,
     TYPE_MASK_POSITION_YAW,
     Px4Mode,
@@ -142,6 +143,7 @@ class SetpointError(MavlinkError, ValueError):
 # Bounds of what the link sends: far outside any flight, well inside what MAVLink's float32 fields carry.
 MAX_POSITION_M = 1e4
 MAX_SPEED_MPS = 1e3
+MAX_ACCELERATION_MPS2 = 1e3
 MAX_TIME_S = 1e9
 
 
@@ -564,6 +566,8 @@ class Setpoint:
     position_m: np.ndarray
     yaw_rad: float
     velocity_mps: np.ndarray | None
+    acceleration_mps2: np.ndarray | None = None
+    """Feed-forward; sent only with a velocity."""
 
 
 # --- the link ----------------------------------------------------------------------------------------
@@ -829,11 +833,22 @@ class FlightControllerLink:
     # --- setpoint stream ---------------------------------------------------------------------------
 
     def set_setpoint(
-        self, position_m: np.ndarray, yaw_rad: float, velocity_mps: np.ndarray | None = None, t_s: float | None = None
+        self,
+        position_m: np.ndarray,
+        yaw_rad: float,
+        velocity_mps: np.ndarray | None = None,
+        t_s: float | None = None,
+        acceleration_mps2: np.ndarray | None = None,
     ) -> None:
-        """Store the latest setpoint (world frame, yaw about z up), stamped `t_s` (default: now)."""
+        """Store the latest setpoint (world frame, yaw about z up), stamped `t_s` (default: now). An
+        acceleration feed-forward needs a velocity (PX4 ignores it otherwise)."""
         position = _checked_vector(position_m, MAX_POSITION_M, "setpoint position")
         velocity = None if velocity_mps is None else _checked_vector(velocity_mps, MAX_SPEED_MPS, "velocity")
+        acceleration = None
+        if acceleration_mps2 is not None:
+            if velocity is None:
+                raise SetpointError("an acceleration feed-forward needs a velocity setpoint")
+            acceleration = _checked_vector(acceleration_mps2, MAX_ACCELERATION_MPS2, "acceleration")
         if not math.isfinite(yaw_rad):
             raise SetpointError(f"setpoint yaw must be finite, got {yaw_rad!r}")
         self._setpoint = Setpoint(
@@ -841,6 +856,7 @@ class FlightControllerLink:
             _ro(position),
             float(yaw_rad),
             None if velocity is None else _ro(velocity),
+            None if acceleration is None else _ro(acceleration),
         )
 
     def clear_setpoint(self) -> None:
@@ -874,10 +890,14 @@ class FlightControllerLink:
             self._stream_since_s = None
             return
         position = vector_project_to_ned(sp.position_m)
+        acceleration = np.zeros(3)
         if sp.velocity_mps is None:
             mask, velocity = TYPE_MASK_POSITION_YAW, np.zeros(3)
-        else:
+        elif sp.acceleration_mps2 is None:
             mask, velocity = TYPE_MASK_POSITION_VELOCITY_YAW, vector_project_to_ned(sp.velocity_mps)
+        else:
+            mask, velocity = TYPE_MASK_POSITION_VELOCITY_ACCELERATION_YAW, vector_project_to_ned(sp.velocity_mps)
+            acceleration = vector_project_to_ned(sp.acceleration_mps2)
         boot_ms = int(now * 1000) & 0xFFFFFFFF
         sysid, compid = self.autopilot
         msg = self.codec.mav.set_position_target_local_ned_encode(
@@ -888,9 +908,7 @@ class FlightControllerLink:
             mask,
             *position.tolist(),
             *velocity.tolist(),
-            0.0,
-            0.0,
-            0.0,
+            *acceleration.tolist(),
             -sp.yaw_rad,
             0.0,
         )

@@ -19,6 +19,7 @@ from drivers.mavlink_frames import (
     TYPE_MASK_POSITION_YAW,
     TYPE_MASK_VELOCITY_YAW_RATE,
     Px4Mode,
+    TypeMask,
     quaternion_project_to_ned,
 )
 from sitl.autopilot.autopilot import FlightMode
@@ -354,6 +355,20 @@ def test_setpoint_stream_sends_only_fresh_setpoints_with_the_right_mask() -> Non
     assert wire.messages()[-1].type_mask == TYPE_MASK_POSITION_YAW
     with pytest.raises(ValueError, match="within"):
         link.set_setpoint(np.array([1e9, 0.0, 0.0]), 0.0)
+
+
+def test_acceleration_feed_forward_reaches_the_autopilot_in_the_project_frame(server: MavlinkServer) -> None:
+    now = [10.0]
+    link, wire = connected_link(now)
+    link.set_setpoint(np.array([1.0, 2.0, 3.0]), 0.5, np.zeros(3), acceleration_mps2=np.array([0.2, -0.1, 0.05]))
+    link._stream_tick()
+    sent = wire.messages()[-1]
+    assert sent.type_mask == TypeMask.YAW_RATE_IGNORE  # position, velocity and acceleration all used
+    assert (sent.afx, sent.afy, sent.afz) == pytest.approx((0.2, 0.1, -0.05))  # NED
+    feed(server, sent)
+    np.testing.assert_allclose(server.autopilot.offboard_setpoint.acceleration_mps2, [0.2, -0.1, 0.05], atol=1e-6)
+    with pytest.raises(ValueError, match="needs a velocity"):
+        link.set_setpoint(np.zeros(3), 0.0, acceleration_mps2=np.ones(3))
 
 
 def test_send_vision_encodes_odometry_in_ned_with_both_time_bases() -> None:

@@ -42,9 +42,11 @@ class AdmittanceConfig(StrictModel):
     """BEYOND: regulate the contact force to this value (N); None is the paper's pure admittance."""
     setpoint_stiffness_n_per_m: NonNegative = 0.0
     """k_d used in force set-point mode (0: integrate the force error until it vanishes)."""
-    setpoint_damping_n_s_per_m: Positive = 60.0
-    """b_d used in force set-point mode: slower than the paper's 30 against a 2000 N/m wall, which
-    with the arm's own lag would otherwise ring."""
+    setpoint_damping_n_s_per_m: Positive = 45.0
+    """b_d used in force set-point mode: slower than the paper's 30 against a 2000 N/m wall, which with
+    the arm's own lag would otherwise ring. Measured on S2-force-1N/2N (lockstep, seeds 0-2, with the
+    contact feed-forward of ControlCore): b = 45 settles every run within 0.07 N of the request in the
+    last 3 s; 60 left 1.10 N (seed 1)."""
     max_yield_m: Positive = 0.10
     """Bound on |dx|: the arm cannot reach farther than this from its planned posture anyway."""
     paper_row_jacobian: bool = False
@@ -156,6 +158,8 @@ class ContactDetector:
             raise ValueError("the release threshold must be below the contact threshold")
         self.on_n, self.off_n, self.on_s, self.off_s = on_n, off_n, on_s, off_s
         self.in_contact = False
+        self.changed_s = -math.inf
+        """When `in_contact` last changed (s)."""
         self._since_s: float | None = None
 
     def update(self, t_s: float, normal_force_n: float) -> bool:
@@ -170,5 +174,6 @@ class ContactDetector:
             and t_s - self._since_s >= (self.off_s if self.in_contact else self.on_s)
         ):
             self.in_contact = not self.in_contact
+            self.changed_s = t_s
             self._since_s = None
         return self.in_contact

@@ -18,7 +18,7 @@ from where they were, and the admittance's offsets ride on top of them.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Literal
 
 import numpy as np
@@ -49,6 +49,9 @@ PlannerName = Literal["holder", "nmpc", "clik", "two-stage"]
 # The contact geometry (the normal in the sensor frame, the arm Jacobian for E44) is refreshed at most
 # this often: the NMPC's sample time; the arm turns the sensor by a degree or two in that time.
 CONTACT_GEOMETRY_PERIOD_S = 0.1
+# The contact-force feed-forward of force set-point mode is faded in over this time after first contact
+# (s): about the time the regulated force takes to build up.
+CONTACT_FEEDFORWARD_RAMP_S = 0.25
 
 
 class ContactConfig(StrictModel):
@@ -82,7 +85,10 @@ class ControlCoreConfig(StrictModel):
     plan_from: Literal["measured", "reference"] = "measured"
     """What a rate planner plans from each period (see ControlCore._planning_start)."""
     platform_feedforward: bool = False
+    """Stream the plan's velocity and acceleration to the flight controller with a position ramp (True),
+    or only x_r(k+1) as a position setpoint, as the paper's low level gets it (False)."""
     setpoint_lookahead_s: Positive = 0.5
+    """Without feed-forward, the platform's position setpoint is the planned state this far ahead."""
     target_integral_per_s: float = 0.5
     """Integral action on the end-effector target (1/s; 0 is the paper's NMPC alone): removes the steady
     offset the soft costs leave."""
@@ -90,9 +96,10 @@ class ControlCoreConfig(StrictModel):
     """...integrating only while the tool is this close to its target..."""
     target_integral_limit_m: Positive = 0.02
     """...and never moving the target by more than this per axis (m)."""
-    """Without feed-forward, the platform's position setpoint is the planned state this far ahead."""
-    """Stream the plan's velocity and acceleration to the flight controller with a position ramp (True),
-    or only x_r(k+1) as a position setpoint, as the paper's low level gets it (False)."""
+    contact_force_feedforward: bool = True
+    """In contact, add `ControlCore.contact_reaction_mps2` to the platform's acceleration feed-forward
+    (force set-point mode only). Measured on S2-force-1N (lockstep, seed 0): mean force over the last
+    3 s 1.154 N without, 1.039 N with (and b_d = 45)."""
     reanchor_distance_m: Positive = 0.10
     reanchor_angle_rad: Positive = 0.17
     feedback_correction_per_s: float = 1.0
@@ -188,6 +195,7 @@ class ControlCore:
         self.target_bias_m = np.zeros(3)
         self._parked_rad: np.ndarray | None = None
         self._arm_override: JointRamp | None = None
+        self._total_mass_kg = model.robot.total_mass_kg
 
     def _period(self) -> float:
         if self.rate_planner is not None:
@@ -350,7 +358,22 @@ class ControlCore:
         offset = self.joint_offset_rad()
         if offset.any():
             joints = JointReference(joints.q_rad + offset, joints.qdot_radps, joints.qddot_radps2)
+        if self.config.contact_force_feedforward and self.contact.in_contact:
+            platform = replace(platform, acceleration_mps2=platform.acceleration_mps2 + self.contact_reaction_mps2(t_s))
         return platform, joints
+
+    def contact_reaction_mps2(self, t_s: float) -> np.ndarray:
+        """In force set-point mode, the acceleration that cancels the push the wall will give back once
+        the force is regulated: the set-point force, into the surface, over the robot's mass (world
+        frame), faded in over `CONTACT_FEEDFORWARD_RAMP_S` from the first contact. Without it the push
+        moves the platform back until the flight controller's position integrator catches up (seconds)
+        and the force follows that drift. The measured force is not fed forward: that closes a loop
+        through the flight controller's lag which, measured on S2, rings up to 6 N."""
+        force = self.admittance.config.force_setpoint_n
+        if force is None:
+            return np.zeros(3)
+        fade = min(1.0, (t_s - self.contact.changed_s) / CONTACT_FEEDFORWARD_RAMP_S)
+        return -(fade * force / self._total_mass_kg) * self.normal
 
     # --- arm layer ------------------------------------------------------------------------------------
 

@@ -361,7 +361,11 @@ class CompanionRuntime:
                     sp = PlatformSetpoint(frozen[0], frozen[1], np.zeros(3))
                 else:
                     sp = self.core.references(self.now())[0]
-                self.link.set_setpoint(sp.position_m, sp.yaw_rad, sp.velocity_mps)
+                # The acceleration feed-forward is sent only when there is one (the contact reaction of
+                # force set-point mode, or the plan's with platform_feedforward): otherwise PX4 gets
+                # position and velocity alone, as it always did.
+                acceleration = sp.acceleration_mps2 if sp.acceleration_mps2.any() else None
+                self.link.set_setpoint(sp.position_m, sp.yaw_rad, sp.velocity_mps, acceleration_mps2=acceleration)
                 self.recorder.setpoint(self.now(), sp)
                 now = self.clock()
                 if last_sent is not None:

@@ -1,0 +1,53 @@
+"""The paper's S1 step and S2 contact flown in the lockstep simulation with the NMPC, metrics pinned.
+
+Bounds are the issue's acceptance figures where it gives them (S1 overshoot, arrival; force set-point
+within 0.1 N; the safety distances), and otherwise the measured values with a margin, so a change that
+makes the contact or the step worse shows here before it shows in a scenario run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sitl.run import run_scenario
+from sitl.scenario import load_scenario
+
+pytestmark = pytest.mark.slow
+
+
+def _metrics(name: str, tmp_path: Path) -> dict[str, Any]:
+    return run_scenario(load_scenario(name), 0, tmp_path / name, figures=False).metrics
+
+
+def _assert_safe(m: dict[str, Any]) -> None:
+    assert all(count == 0 for count in m["safety"]["violations"].values()), m["safety"]["violations"]
+    assert m["safety"]["min_d_we_m"] is None or m["safety"]["min_d_we_m"] >= 0.215  # None: no wall
+    assert m["safety"]["min_ee_platform_distance_m"] >= 0.445
+
+
+def test_s1_step_arrives_in_time_with_little_overshoot(tmp_path: Path) -> None:
+    m = _metrics("S1", tmp_path)
+    assert m["ee"]["x"]["overshoot_pct"] <= 2.0
+    assert m["ee"]["arrival_time_s"][0] <= 8.0
+    _assert_safe(m)
+
+
+def test_s2_paper_admittance_touches_lightly_and_safely(tmp_path: Path) -> None:
+    contact = (m := _metrics("S2", tmp_path))["contact"]
+    assert contact["first_contact_s"] is not None
+    # Table 5's k_d = 1 N/m against a target 2 cm behind the wall: a light touch (measured 0.35 N peak).
+    assert 0.1 <= contact["peak_force_n"] <= 1.0
+    assert contact["max_penetration_m"] <= 0.002
+    _assert_safe(m)
+
+
+@pytest.mark.parametrize(("name", "force_n"), [("S2-force-1N", 1.0), ("S2-force-2N", 2.0)])
+def test_force_setpoint_mode_holds_the_requested_force(name: str, force_n: float, tmp_path: Path) -> None:
+    contact = (m := _metrics(name, tmp_path))["contact"]
+    assert contact["mean_force_last3s_n"] == pytest.approx(force_n, abs=0.1)
+    assert contact["contact_losses"] == 0
+    assert contact["peak_force_n"] <= 2.0 * force_n  # measured 1.50 and 3.10 N
+    _assert_safe(m)
