@@ -4,7 +4,7 @@ seeds, and the documented, reproducible tuning of the CLIK gain."""
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,10 +34,13 @@ class ComparisonRow:
     lateral_m: float
     overshoot_x_pct: float | None
     solve_median_ms: float | None
+    hold_longitudinal_m: float = float("nan")
+    """Peak-to-peak after settling (inside 0.02 m of the target) instead of after arrival."""
+    hold_vertical_m: float = float("nan")
 
 
-def _fluctuation(metrics: dict[str, Any], axis: str) -> float:
-    value = metrics["ee"][axis]["max_fluctuation_m"]
+def _fluctuation(metrics: dict[str, Any], axis: str, key: str = "max_fluctuation_m") -> float:
+    value = metrics["ee"][axis][key]
     return float("nan") if value is None else float(value)
 
 
@@ -66,6 +69,11 @@ def compare(
     return rows, markdown, document
 
 
+def _worst(values: Iterable[float]) -> float:
+    """The largest value, NaN (a run that never settled) ignored; NaN if there is none."""
+    return max((v for v in values if v == v), default=float("nan"))
+
+
 def _row(output: RunOutput, planner: str, seed: int) -> ComparisonRow:
     m = output.metrics
     solve = m["compute"]["nmpc_solve_ms"]["median"]
@@ -78,14 +86,17 @@ def _row(output: RunOutput, planner: str, seed: int) -> ComparisonRow:
         _fluctuation(m, "y"),
         m["ee"]["x"]["overshoot_pct"],
         solve,
+        _fluctuation(m, "x", "hold_fluctuation_m"),
+        _fluctuation(m, "z", "hold_fluctuation_m"),
     )
 
 
 def _table(rows: list[ComparisonRow], seeds: Sequence[int]) -> tuple[str, dict[str, Any]]:
     """Table 6 style: the worst maximum fluctuation over the seeds, per axis, and NMPC's reduction."""
     lines = [
-        "| scenario | controller | longitudinal (m) | vertical (m) | lateral (m) | paper longitudinal / vertical (m) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| scenario | controller | longitudinal (m) | vertical (m) | lateral (m) | paper longitudinal / vertical (m) "
+        "| held: longitudinal / vertical (m) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     document: dict[str, Any] = {"seeds": list(seeds), "rows": [row.__dict__ for row in rows], "reductions": {}}
     by_key: dict[tuple[str, str], list[ComparisonRow]] = {}
@@ -99,9 +110,12 @@ def _table(rows: list[ComparisonRow], seeds: Sequence[int]) -> tuple[str, dict[s
             max(r.lateral_m for r in group),
         )
         x, z, y = worst[(scenario, planner)]
+        hx, hz = _worst(r.hold_longitudinal_m for r in group), _worst(r.hold_vertical_m for r in group)
         paper = PAPER_TABLE6.get((scenario, planner))
         paper_text = f"{paper[0]:.4f} / {paper[1]:.4f}" if paper else "-"
-        lines.append(f"| {scenario} | {planner.upper()} | {x:.4f} | {z:.4f} | {y:.4f} | {paper_text} |")
+        lines.append(
+            f"| {scenario} | {planner.upper()} | {x:.4f} | {z:.4f} | {y:.4f} | {paper_text} | {hx:.4f} / {hz:.4f} |"
+        )
     lines.append("")
     lines.append("| scenario | reduction longitudinal | reduction vertical | paper |")
     lines.append("| --- | --- | --- | --- |")
@@ -115,7 +129,10 @@ def _table(rows: list[ComparisonRow], seeds: Sequence[int]) -> tuple[str, dict[s
     lines.append("")
     lines.append(
         f"Maximum fluctuation: peak-to-peak end-effector position per axis from each target's arrival to its "
-        f"end, worst segment; worst over seeds {list(seeds)}."
+        f"end, worst segment; worst over seeds {list(seeds)}. Arrival is the first entry into max(0.1 |step|, "
+        f"0.02 m) of the target, so on the 0.5 m and 0.3 m steps the figure cannot fall much below 0.05 m and "
+        f"0.03 m for a planner that approaches smoothly. 'Held' is the same peak-to-peak from settling (inside "
+        f"0.02 m for good) to the segment's end."
     )
     return "\n".join(lines) + "\n", document
 
