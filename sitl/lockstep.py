@@ -103,6 +103,10 @@ def rate_planner(scenario: Scenario, model: RobotModel, surface: SurfacePlane | 
     return NmpcRatePlanner(model, nmpc, surface, scenario.companion.target_preview)
 
 
+_NO_WALL_DISTANCES = np.full(4, np.nan)
+"""d_WE recorded when the world has no wall."""
+
+
 def platform_motion(telemetry: Telemetry) -> PlatformMotion:
     """The platform motion the companion knows: the flight controller's estimate."""
     est = telemetry.estimate
@@ -267,10 +271,12 @@ class LockstepSimulation:
 
     def _record(self, t: float) -> None:
         plant, d = self.plant, self.plant.data
-        position, R = d.qpos[0:3], plant.rotation
-        d_we = plant.wall_distances_m(position, R) if self.scenario.world.wall.enabled else np.full(4, np.nan)
-        ee = plant.ee_position_m
-        ee_distance = np.linalg.norm((ee - position) @ R)  # |R^T (p_e - p_a)|
+        # Views into MuJoCo's state (read here, copied by the concatenation): this runs at RECORD_HZ.
+        position, R = d.qpos[0:3], d.xmat[plant.platform_body].reshape(3, 3)
+        d_we = plant.wall_distances_m(position, R) if self.scenario.world.wall.enabled else _NO_WALL_DISTANCES
+        ee = d.site_xpos[plant.ee_site]
+        offset_body = (ee - position) @ R  # R^T (p_e - p_a)
+        ee_distance = math.sqrt(float(offset_body @ offset_body))
         self.recorder.add("truth", t, np.concatenate((
             d.qpos, d.qvel, ee, plant.contact_force_n, plant.wind_mps, plant.rotor_speed_radps,
             d.act[plant.servo_act], d_we, (ee_distance,),
