@@ -4,6 +4,7 @@ the reader makes of it, the measured signals under the truth's column names, and
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 from pathlib import Path
@@ -187,3 +188,22 @@ def test_close_is_idempotent_and_finishes_the_file(tmp_path: Path) -> None:
                        "text": ""}  # fmt: skip
     assert meta.name == "run" and meta.metadata == {"format": "ductedfan-flightlog", "format_version": "1",
                                                     "source": "flight"}  # fmt: skip
+
+
+def test_closed_writers_leave_no_channel_alive(tmp_path: Path) -> None:
+    """foxglove-sdk keeps every `foxglove.Channel` in a module-level registry that `close()` does not
+    empty; a process that writes one log per run (the soak: one per cycle) must not keep every closed log's
+    channels and schemas (it did: 8 per writer, 9 with the simulation truth)."""
+    import foxglove.channel
+
+    def alive() -> int:
+        gc.collect()
+        return sum(1 for o in gc.get_objects() if isinstance(o, foxglove.channel.Channel))
+
+    before = alive()
+    for k in range(3):
+        with FlightLogWriter(tmp_path / f"{k}.mcap", {"source": "flight"}) as log:
+            log.write_mode(0.0, mode="OFFBOARD", previous="POSCTL", armed=True)
+            log.write_sim_truth(0.0, ["a"], np.zeros(1))
+        del log
+    assert alive() == before

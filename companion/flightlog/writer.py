@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import foxglove
+import foxglove.channel
 import numpy as np
 from foxglove.channels import FrameTransformsChannel, LogChannel, PoseInFrameChannel, SceneUpdateChannel
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -104,6 +105,16 @@ def _quaternion(wxyz: np.ndarray) -> Quaternion:
     return Quaternion(x=x, y=y, z=z, w=w)
 
 
+def _forget_channel(channel: foxglove.Channel) -> None:
+    """Drop a closed channel from foxglove-sdk's module-level registry (`foxglove.channel._channels_by_id`,
+    the look-up of `foxglove.log`): the SDK (0.30) adds every `foxglove.Channel` to it and never removes
+    one, not even on `close()`, so each writer's JSON channels and their schemas stayed alive for the life
+    of the process (the soak's 8 channels, ~15 kB, per cycle)."""
+    registry = getattr(foxglove.channel, "_channels_by_id", None)
+    if isinstance(registry, dict) and registry.get(channel.id()) is channel:
+        del registry[channel.id()]
+
+
 class FlightLogWriter:
     """One MCAP flight log. Use as a context manager, or call `close()`; `path=None` writes no file (the
     channels still reach a live view on `context`)."""
@@ -168,6 +179,9 @@ class FlightLogWriter:
             channels.append(self._truth)
         for channel in channels:
             channel.close()
+        for channel in [*self._json.values(), self._truth]:
+            if channel is not None:
+                _forget_channel(channel)
 
     def __enter__(self) -> FlightLogWriter:
         return self

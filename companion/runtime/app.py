@@ -17,12 +17,14 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import ctypes
 import dataclasses
 import datetime
 import json
 import logging
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -32,15 +34,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.analysis.mission_metrics import mission_metrics
 from companion.control.core import ControlCore
 from companion.control.nmpc.planner import NmpcStatus
 from companion.control.nmpc_rate import NmpcRatePlanner
 from companion.control.planning import SurfacePlane
 from companion.control.types import PlatformSetpoint, ServoCommand
-from companion.flightlog.cli import LOG_FILENAME, log_metrics
-from companion.flightlog.reader import read_flight_log
-from companion.flightlog.schemas import FlightLogError, RunInfo
+from companion.flightlog.cli import LOG_FILENAME
+from companion.flightlog.schemas import RunInfo
 from companion.mission.planner_limits import nmpc_for_mission
 from companion.mission.runner import FcRequest, MissionInputs, MissionRunner, RunnerState
 from companion.mission.schema import Mission
@@ -80,6 +80,9 @@ STOP_SIGNAL_GRACE_S = 8.0
 TARE_TIMEOUT_S = 5.0
 # The force loop waits this long for a sample before counting the sensor silent once more (s).
 FORCE_SILENCE_S = 0.1
+# The child process that reads a run's metrics back from its log gets this long (s); a 20 s hover's log
+# takes under 1 s here, process start included.
+METRICS_TIMEOUT_S = 60.0
 
 
 RUNTIME_GIL_SWITCH_INTERVAL_S = 5e-4
@@ -87,9 +90,35 @@ RUNTIME_GIL_SWITCH_INTERVAL_S = 5e-4
 default switch interval (5 ms) alone gave 6 ms p99 jitter."""
 
 
+MALLOC_MMAP_THRESHOLD_BYTES = 512 * 1024
+"""Blocks from this size on are mmapped, and unmapped when freed (`fix_malloc_thresholds`); above the
+256 kB buffer of every asyncio datagram read (MAVLink, NatNet), which must stay on the heap."""
+MALLOC_TRIM_THRESHOLD_BYTES = 2 * MALLOC_MMAP_THRESHOLD_BYTES
+"""A heap's free top beyond this goes back to the system (glibc's dynamic rule: twice the mmap threshold)."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
+
+
+def fix_malloc_thresholds() -> bool:
+    """Keep glibc from raising its mmap threshold as the process runs; True if glibc took it.
+
+    By default, freeing a large mmapped block raises the mmap threshold (up to 32 MB) and the trim
+    threshold with it, so later large blocks come from the heaps and stay there when freed (malloc_trim
+    does not return a thread arena's top either). The flight log's zstd compression runs on two fresh
+    worker threads per log, each with an arena of its own and multi-MB buffers, so every run left 1-2.5 MB
+    resident in each arena it touched: +12 MB over a soak's first 20 cycles, and rising."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    mmap_set = mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD_BYTES)
+    trim_set = mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD_BYTES)
+    return mmap_set == 1 and trim_set == 1
+
+
 def configure_process() -> None:
     """Process-wide settings of the companion (called by its command-line entry points, not on import)."""
     sys.setswitchinterval(RUNTIME_GIL_SWITCH_INTERVAL_S)
+    fix_malloc_thresholds()
 
 
 def _percentiles_ms(values: deque[float]) -> dict[str, float]:
@@ -536,19 +565,24 @@ class CompanionRuntime:
         self.recorder = RuntimeRecorder(path, info, self.robot, c.live_view_port, c.live_view_host)
 
     def _close_flight_log(self) -> None:
-        """Close the log, then write the run's metrics (read back from the log) and its timing report."""
+        """Close the log, then write the run's timing report and its metrics (read back from the log by a
+        child process, `run_metrics`: the read-back's burst of Python objects stayed in this process's
+        heap after every run)."""
         self.recorder.close()
         if self.recorder.path is None:
             return
         (self.run_dir / "timing.json").write_text(json.dumps(self.report.timing(), indent=2) + "\n", encoding="utf-8")
+        command = [sys.executable, "-m", "companion.runtime.run_metrics", str(self.recorder.path),
+                   str(self.run_dir / "metrics.json")]  # fmt: skip
+        if self.config.robot_description is not None:
+            command += ["--robot", str(self.config.robot_description)]
         try:
-            recording, events, metadata = read_flight_log(self.recorder.path, self.robot)
-            metrics = log_metrics(recording, metadata, self.robot)
-            metrics["mission"] = mission_metrics(recording, events)
-        except (FlightLogError, ValueError, IndexError) as exc:  # a run too short to measure
+            done = subprocess.run(command, capture_output=True, text=True, timeout=METRICS_TIMEOUT_S, check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
             log.warning("no metrics for %s: %s", self.recorder.path, exc)
             return
-        (self.run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+        if done.returncode != 0:  # a run too short to measure, or the child failed
+            log.warning("no metrics for %s: %s", self.recorder.path, done.stderr.strip()[-2000:])
 
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
