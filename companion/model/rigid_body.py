@@ -135,7 +135,7 @@ class RobotModel:
     @staticmethod
     def configuration(position_m: np.ndarray, rotation: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
         """Pinocchio configuration (11: position, quaternion x y z w, joints)."""
-        quat = pin.Quaternion(np.asarray(rotation, float)).coeffs()
+        quat = pin.Quaternion(np.asfortranarray(rotation, float)).coeffs()  # Fortran order: see _rnea
         return np.concatenate([np.asarray(position_m, float), quat, np.asarray(q_rad, float)])
 
     @staticmethod
@@ -210,7 +210,9 @@ class RobotModel:
             self._platform_in_buffers = platform
             R = platform.rotation
             config[0:3] = platform.position_m
-            config[3:7] = pin.Quaternion(R).coeffs()
+            # Fortran order: eigenpy 3.13's Quaternion(R) leaks the copy (80 B) it makes of a C-ordered
+            # matrix; here once per arm step (0.3-0.5 MB per soak cycle, ~58 MB an hour at 200 Hz).
+            config[3:7] = pin.Quaternion(np.asfortranarray(R)).coeffs()
             omega = platform.angular_velocity_body_radps
             v[0:3] = platform.velocity_mps @ R  # R^T v_world: Pinocchio's free-flyer velocity is the body twist
             v[3:6] = omega
