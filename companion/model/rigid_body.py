@@ -35,6 +35,13 @@ def euler_rate_to_body_rate(rpy_rad: np.ndarray) -> np.ndarray:
     return np.array([[1.0, 0.0, -sp], [0.0, cr, sr * cp], [0.0, -sr, cr * cp]])
 
 
+def _quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """Pinocchio's (x, y, z, w) quaternion of a rotation matrix. The matrix goes in Fortran order:
+    eigenpy 3.13's Quaternion(R) leaks the copy (80 B) it makes of a C-ordered one, which once per arm
+    step came to 0.3-0.5 MB per soak cycle (~58 MB an hour at 200 Hz)."""
+    return pin.Quaternion(np.asfortranarray(rotation, float)).coeffs()
+
+
 @dataclass(frozen=True)
 class PlatformMotion:
     """Measured motion of the platform, the input the arm feed-forward needs (E40)."""
@@ -135,7 +142,7 @@ class RobotModel:
     @staticmethod
     def configuration(position_m: np.ndarray, rotation: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
         """Pinocchio configuration (11: position, quaternion x y z w, joints)."""
-        quat = pin.Quaternion(np.asfortranarray(rotation, float)).coeffs()  # Fortran order: see _rnea
+        quat = _quaternion_xyzw(rotation)
         return np.concatenate([np.asarray(position_m, float), quat, np.asarray(q_rad, float)])
 
     @staticmethod
@@ -210,9 +217,7 @@ class RobotModel:
             self._platform_in_buffers = platform
             R = platform.rotation
             config[0:3] = platform.position_m
-            # Fortran order: eigenpy 3.13's Quaternion(R) leaks the copy (80 B) it makes of a C-ordered
-            # matrix; here once per arm step (0.3-0.5 MB per soak cycle, ~58 MB an hour at 200 Hz).
-            config[3:7] = pin.Quaternion(np.asfortranarray(R)).coeffs()
+            config[3:7] = _quaternion_xyzw(R)
             omega = platform.angular_velocity_body_radps
             v[0:3] = platform.velocity_mps @ R  # R^T v_world: Pinocchio's free-flyer velocity is the body twist
             v[3:6] = omega
