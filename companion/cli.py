@@ -6,6 +6,8 @@ Sub-commands:
   check FILE           validate a mission (schema, reachability) and dry-run it in lockstep
   sitl --mission FILE  fly a mission over the wire against a SITL world started for it
   run --config FILE    the robot's runtime (systemd starts it): links up, fly the mission, exit
+  vision-bridge --config FILE
+                       the mocap pose to the autopilot as vision odometry, in a process of its own
   compare S3 S4        NMPC against CLIK on the same seeds: the paper's Table 6, as Markdown and JSON
   tune clik            the CLIK gain minimising the integrated error on S1 over a grid
   bench sim            measure the lockstep simulation's real-time factor
@@ -77,6 +79,13 @@ def _parser() -> argparse.ArgumentParser:
 
     add_sitl_arguments(commands.add_parser("sitl", help="fly a mission over the wire against a SITL world"))
     add_run_arguments(commands.add_parser("run", help="the robot's runtime: links up, fly the mission, exit"))
+    bridge = commands.add_parser("vision-bridge", help="the mocap pose to the autopilot, in a process of its own")
+    bridge.add_argument(
+        "--config", type=Path, required=True, help="companion.yaml (its links.natnet, links.vision_bridge)"
+    )
+    bridge.add_argument(
+        "--check", action="store_true", help="exit 0 if the file hands the vision to the bridge, else 1"
+    )
     add_soak_arguments(commands.add_parser("soak", help="hover and contact cycles with random faults in SITL"))
 
     compare = commands.add_parser("compare", help="NMPC against CLIK on the same scenarios and seeds (Table 6)")
@@ -138,6 +147,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.command == "run":
                 return runtime_cli.run_main(args)
             return runtime_cli.sitl_main(args) if args.command == "sitl" else runtime_cli.bench_loops_main(args)
+        if args.command == "vision-bridge":
+            from companion.runtime.vision_bridge import vision_bridge_main
+
+            return vision_bridge_main(args.config, args.check)
         if args.command == "soak":
             from companion.runtime.soak import soak_main
 

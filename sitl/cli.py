@@ -37,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--seed", type=int, default=0)
     up.add_argument("--offboard-port", type=int, default=14540, help="where the companion listens (PX4: 14540)")
     up.add_argument("--gcs-port", type=int, default=14550, help="where a ground station listens (PX4: 14550)")
+    up.add_argument("--vision-port", type=int, default=None, help="a vision link too, sending here (PX4 SITL: 14030)")
     up.add_argument("--faults", default=None, help="fault schedule to inject: a shipped name or a YAML file")
     return parser
 
@@ -76,7 +77,12 @@ async def _up(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     async with SitlWorld(
-        scenario, args.seed, offboard_port=args.offboard_port, gcs_port=args.gcs_port, faults=faults
+        scenario,
+        args.seed,
+        offboard_port=args.offboard_port,
+        gcs_port=args.gcs_port,
+        faults=faults,
+        vision_port=args.vision_port,
     ) as world:
         endpoints = json.dumps(world.endpoints().as_dict(), indent=2)
         if args.endpoints is not None:

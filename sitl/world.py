@@ -129,6 +129,8 @@ class WorldEndpoints:
     servo_baud: int
     can_interface: str
     can_channel: str
+    mavlink_vision_url: str | None = None
+    """What a vision bridge opens: the autopilot's vision link (None: the world has none)."""
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -143,7 +145,10 @@ class SitlWorld:
         offboard_port: int = 14540,
         gcs_port: int = 14550,
         faults: FaultSchedule | None = None,
+        vision_port: int | None = None,
     ) -> None:
+        """`vision_port`: where the autopilot's vision link sends (a vision bridge listens there); None: no
+        vision link."""
         self.scenario = scenario
         self.faults = faults
         self.injector: FaultInjector | None = None
@@ -157,7 +162,7 @@ class SitlWorld:
             self.robot, scenario.world, scenario.autopilot, start, seed, vision_direct=False, offboard_at_start=False
         )
         self.ports = PlantPorts(self.vehicle)
-        self.offboard_port, self.gcs_port = offboard_port, gcs_port
+        self.offboard_port, self.gcs_port, self.vision_port = offboard_port, gcs_port, vision_port
         self.natnet: NatNetServer | None = None
         self.servo_bus: ServoBusEmulator | None = None
         self.can_board: NetCanEmulator | None = None
@@ -201,6 +206,8 @@ class SitlWorld:
             offboard_local_port=0,
             gcs_remote_port=self.gcs_port,
             offboard_remote_port=self.offboard_port,
+            vision_local_port=0,
+            vision_remote_port=self.vision_port,
         )
         server = MavlinkServer(self.vehicle, config)
         await server.start()
@@ -244,6 +251,7 @@ class SitlWorld:
             natnet_server="127.0.0.1", natnet_command_port=self.natnet.command_port, natnet_rigid_body=RIGID_BODY_NAME,
             servo_port=self.servo_bus.port_path, servo_baud=SERVO_BAUD,
             can_interface="slcan", can_channel=self.can_channel,
+            mavlink_vision_url=None if self.vision_port is None else f"udpin://127.0.0.1:{self.vision_port}",
         )  # fmt: skip
 
     async def stop(self) -> None:

@@ -1,11 +1,11 @@
 """The companion runtime: one asyncio process running the control core between the robot's devices.
 
 Every long-running task lives under one TaskGroup and has a name: vision forwarding (NatNet -> MAVLink
-ODOMETRY at the mocap rate), the arm loop (sync read -> arm controller -> sync write, 200 Hz), the force
-sensor (-> contact layer, 500 Hz), the planner (NMPC in a worker thread, every T_s), the setpoint
-stream (50 Hz), the mission runner (10 Hz) and the systemd watchdog. The control core is the same
-object graph the lockstep simulation runs (design.md decision 1). Time for the core is seconds since
-start on the monotonic clock.
+ODOMETRY at the mocap rate, unless the vision bridge process does it: `vision_bridge`), the arm loop
+(sync read -> arm controller -> sync write, 200 Hz), the force sensor (-> contact layer, 500 Hz), the
+planner (NMPC in a worker thread, every T_s), the setpoint stream (50 Hz), the mission runner (10 Hz) and
+the systemd watchdog. The control core is the same object graph the lockstep simulation runs (design.md
+decision 1). Time for the core is seconds since start on the monotonic clock.
 
 Shutdown (SIGTERM, the mission's end, a fatal error): stop streaming setpoints (the autopilot's own
 offboard-loss failsafe takes over, design.md decision 7), ramp the servo currents down, torque off,
@@ -200,6 +200,7 @@ class CompanionRuntime:
         self.servos: DynamixelBus | None = None
         self.force: AtiNetCanSensor | None = None
         self._streaming = False
+        self._bridge_forwards_vision = config.links.vision_bridge.enabled
         self._last_mode = "UNKNOWN"
         self._offboard_taken = False
         """OFFBOARD was left without the companion asking: never ask for it again in this run."""
@@ -284,10 +285,11 @@ class CompanionRuntime:
     # --- the loops ------------------------------------------------------------------------------------
 
     def _on_pose(self, pose: RigidBodyPose) -> None:
-        """Each mocap sample: into the state, and on to the flight controller as vision odometry."""
+        """Each mocap sample: into the state, and on to the flight controller as vision odometry unless the
+        vision bridge forwards it (links.vision_bridge: then the autopilot keeps it when we die)."""
         self.state.on_pose(pose)
         self.recorder.pose(pose.capture_time_s - self.t0, pose)
-        if self.link is not None and pose.tracking_valid:
+        if self.link is not None and pose.tracking_valid and not self._bridge_forwards_vision:
             sent = self.link.send_vision(pose.capture_time_s, pose.position_m, pose.quaternion_wxyz)
             if sent:
                 self.report.vision_latency_ms.append(1e3 * (self.clock() - pose.capture_time_s))

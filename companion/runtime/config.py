@@ -17,7 +17,7 @@ from companion.control.nmpc.config import NmpcConfig
 from companion.safety import FailsafeConfig
 from companion.yamlconfig import StrictModel, load_model
 from drivers.ati_can import AtiNetCanConfig
-from drivers.mavlink import FlightControllerLinkConfig
+from drivers.mavlink import FlightControllerLinkConfig, parse_endpoint
 from drivers.natnet import NatNetClientConfig
 
 Positive = Annotated[float, pydantic.Field(gt=0.0)]
@@ -50,13 +50,56 @@ class ForceSensorLinkConfig(StrictModel):
     """Take the sensor's bias on the ground before take-off (the tool touching nothing)."""
 
 
+MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197
+"""MAVLink's component id for a visual-inertial odometry source: the vision bridge's own."""
+
+
+class VisionLinkConfig(FlightControllerLinkConfig):
+    """The vision bridge's MAVLink link: the driver's settings, with the bridge's own defaults (also when
+    only some keys are given in the file)."""
+
+    endpoint: str = "udpin://127.0.0.1:14030"
+    """PX4 SITL's onboard-payload port; on the robot a second autopilot port (PX4: MAV_2_CONFIG on TELEM 3,
+    or a UDP instance over Ethernet). Not the companion's: a serial port or a bound UDP port has one owner."""
+    component_id: Annotated[int, pydantic.Field(ge=0, le=255)] = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+
+
+class VisionBridgeConfig(StrictModel):
+    """The vision bridge (`companion vision-bridge`, companion-vision.service): a process of its own that
+    forwards the mocap pose to the autopilot, so that the autopilot keeps its vision when the companion dies."""
+
+    enabled: bool = False
+    """True: the bridge forwards the vision and the companion sends no ODOMETRY (it still reads NatNet for
+    its own state). False: the companion forwards it itself, as in one process."""
+    mavlink: VisionLinkConfig = VisionLinkConfig()
+    """The bridge's own channel to the autopilot (component 197, VISUAL_INERTIAL_ODOMETRY)."""
+
+
 class LinksConfig(StrictModel):
     mavlink: FlightControllerLinkConfig = FlightControllerLinkConfig()
     natnet: NatNetClientConfig = NatNetClientConfig(server_address="127.0.0.1", rigid_body_name="robot")
     servos: ServoLinkConfig = ServoLinkConfig()
     force_sensor: ForceSensorLinkConfig = ForceSensorLinkConfig()
+    vision_bridge: VisionBridgeConfig = VisionBridgeConfig()
     bring_up_timeout_s: Positive = 15.0
     """Every device must be up within this long of the start, or the runtime exits (systemd restarts it)."""
+
+    @pydantic.model_validator(mode="after")
+    def _bridge_has_its_own_channel(self) -> LinksConfig:
+        bridge = self.vision_bridge
+        if bridge.enabled and _channel(bridge.mavlink.endpoint) == _channel(self.mavlink.endpoint):
+            raise ValueError(f"vision_bridge.mavlink.endpoint {bridge.mavlink.endpoint!r} is the companion's own link")
+        if bridge.enabled and bridge.mavlink.component_id == self.mavlink.component_id:
+            raise ValueError("vision_bridge.mavlink.component_id must differ from the companion's (197: VIO)")
+        return self
+
+
+def _channel(endpoint: str) -> tuple[str, int | str]:
+    """What two processes cannot both open: a serial device, or a UDP port (any address binds it)."""
+    parsed = parse_endpoint(endpoint)
+    if parsed.kind == "serial":
+        return "serial", parsed.device
+    return parsed.kind, parsed.port if parsed.kind == "udpin" else f"{parsed.host}:{parsed.port}"
 
 
 class RatesConfig(StrictModel):

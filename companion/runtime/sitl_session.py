@@ -37,6 +37,7 @@ from companion.runtime.config import (
     LinksConfig,
     RuntimeConfig,
     ServoLinkConfig,
+    VisionBridgeConfig,
 )
 from drivers.mavlink import FlightControllerLinkConfig
 from drivers.natnet import NatNetClientConfig
@@ -75,9 +76,18 @@ def runtime_config(endpoints: dict[str, Any], log_dir: Path, base: RuntimeConfig
         ),
         servos=ServoLinkConfig(port=endpoints["servo_port"], baud_rate=endpoints["servo_baud"]),
         force_sensor=ForceSensorLinkConfig(interface=endpoints["can_interface"], channel=endpoints["can_channel"]),
+        vision_bridge=_vision_bridge(endpoints, base.links.vision_bridge),
     )  # fmt: skip
     flight_log = base.flight_log.model_copy(update={"source": "sitl"})
     return base.model_copy(update={"links": links, "log_dir": log_dir, "flight_log": flight_log})
+
+
+def _vision_bridge(endpoints: dict[str, Any], base: VisionBridgeConfig) -> VisionBridgeConfig:
+    """The base's bridge settings on the world's vision link, when the world has one (`sitl up --vision-port`)."""
+    url = endpoints.get("mavlink_vision_url")
+    if url is None:
+        return base
+    return base.model_copy(update={"mavlink": base.mavlink.model_copy(update={"endpoint": url})})
 
 
 def free_udp_port() -> int:

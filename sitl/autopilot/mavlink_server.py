@@ -6,7 +6,10 @@
 * "gcs": local port 18570, sends to 127.0.0.1:14550 (QGroundControl, MAVSDK as a ground station), PX4's
   "normal" stream set with SITL's 50 Hz attitude and position overrides (px4-rc.mavlink);
 * "offboard": local port 14580, sends to 127.0.0.1:14540 (MAVSDK/MAVROS/the companion), PX4's
-  "onboard" stream set, including TIMESYNC requests at 10 Hz.
+  "onboard" stream set, including TIMESYNC requests at 10 Hz;
+* "vision" (only with `vision_remote_port`): local port 14280, sends to 127.0.0.1:14030, PX4 SITL's
+  onboard-payload instance, here with HEARTBEAT and TIMESYNC only: the channel of a vision bridge
+  (`companion vision-bridge`), which needs the autopilot's clock and nothing of its telemetry.
 
 Each link answers whoever talks to it (every address heard from), like PX4. All ports are configurable
 (0 picks a free one; see `ports`). Identity: system 1, component 1, HEARTBEAT as a PX4 multicopter.
@@ -122,6 +125,13 @@ ONBOARD_STREAMS_HZ: dict[str, float] = {
     "POSITION_TARGET_LOCAL_NED": 10.0,
     "SYS_STATUS": 5.0,
 }
+# The vision link carries what a vision bridge needs: the autopilot's heartbeat and its time sync.
+VISION_STREAMS_HZ: dict[str, float] = {"HEARTBEAT": 1.0, "TIMESYNC": 10.0}
+DEFAULT_STREAMS_HZ: dict[str, dict[str, float]] = {
+    "gcs": GCS_STREAMS_HZ,
+    "offboard": ONBOARD_STREAMS_HZ,
+    "vision": VISION_STREAMS_HZ,
+}
 # Vision counts as the active aiding source (SYS_STATUS) this long after the last sample (s).
 VISION_ACTIVE_S = 0.5
 # Estimator types EKF2 fuses from ODOMETRY (protocols.md d.6): UNKNOWN, NAIVE, VISION, VIO.
@@ -154,6 +164,9 @@ class MavlinkServerConfig(StrictModel):
     gcs_remote_port: Port = 14550
     offboard_local_port: Port = 14580
     offboard_remote_port: Port = 14540
+    vision_local_port: Port = 14280
+    vision_remote_port: Port | None = None
+    """Where the vision link sends until someone talks to it (PX4 SITL: 14030); None: no vision link."""
     remote_host: str = "127.0.0.1"
     system_id: Annotated[int, pydantic.Field(ge=1, le=255)] = 1
     component_id: Annotated[int, pydantic.Field(ge=1, le=255)] = 1
@@ -281,19 +294,20 @@ class MavlinkServer:
         cfg = self.config
         self.origin = GeodeticOrigin(*cfg.origin)
         self.stats: Counter[str] = Counter()
+        ports = [("gcs", cfg.gcs_local_port, cfg.gcs_remote_port), ("offboard", cfg.offboard_local_port,
+                 cfg.offboard_remote_port)]  # fmt: skip
+        if cfg.vision_remote_port is not None:
+            ports.append(("vision", cfg.vision_local_port, cfg.vision_remote_port))
         self.links: dict[str, ServerLink] = {
             name: ServerLink(
                 name,
                 local,
                 (cfg.remote_host, remote),
                 MavlinkCodec(cfg.system_id, cfg.component_id, cfg.signing),
-                dict(streams),
+                dict(DEFAULT_STREAMS_HZ[name]),
                 ClockSync(cfg.timesync_convergence_samples),
             )
-            for name, local, remote, streams in (
-                ("gcs", cfg.gcs_local_port, cfg.gcs_remote_port, GCS_STREAMS_HZ),
-                ("offboard", cfg.offboard_local_port, cfg.offboard_remote_port, ONBOARD_STREAMS_HZ),
-            )
+            for name, local, remote in ports
         }
         for name, security in (("gcs", cfg.gcs_security), ("offboard", cfg.offboard_security)):
             if security is not None:
@@ -497,7 +511,7 @@ class MavlinkServer:
         name = _MESSAGE_NAMES.get(msg_id) if msg_id is not None else None
         if name is None or name not in _BUILDERS or not math.isfinite(interval_us):
             return int(CommandResult.UNSUPPORTED if name is None or name not in _BUILDERS else CommandResult.DENIED)
-        defaults = GCS_STREAMS_HZ if link.name == "gcs" else ONBOARD_STREAMS_HZ
+        defaults = DEFAULT_STREAMS_HZ[link.name]
         if interval_us > _INT32_MAX:
             return int(CommandResult.DENIED)  # MESSAGE_INTERVAL could not even report it
         if interval_us < 0:
@@ -796,7 +810,7 @@ class MavlinkServer:
     def _come_back(self) -> None:
         self._down_until_s = None
         for link in self.links.values():
-            link.streams_hz = dict(GCS_STREAMS_HZ if link.name == "gcs" else ONBOARD_STREAMS_HZ)
+            link.streams_hz = dict(DEFAULT_STREAMS_HZ[link.name])
             link.next_due_s.clear()
             link.peers.clear()
             link.clock_sync.reset()
