@@ -5,10 +5,12 @@
 #   1. the `companion` system user and group, member of `dialout` (serial ports)       [only with --root /]
 #   2. /etc/companion/ root:companion 0750; companion.yaml (from companion.yaml.example when present) and
 #      companion.env 0640, written only if absent; secret files (--key, existing *.key) 0600 companion:companion
-#   3. /etc/systemd/system/companion.service (ExecStart=PREFIX/venv/bin/companion run --config ...)
+#   3. /etc/systemd/system/companion.service (ExecStart=PREFIX/venv/bin/companion run --config ...) and
+#      companion-vision.service (the vision bridge: ... companion vision-bridge --config ...)
 #   4. /etc/udev/rules.d/99-u2d2-latency.rules (FTDI latency timer 1 ms)
 #   5. with --with-can: /etc/systemd/network/80-can0.network (can0 at 1 Mbit/s by systemd-networkd)
 #   6. systemctl daemon-reload, udevadm control --reload, systemctl enable companion  [only with --root /]
+#      and companion-vision (its ExecCondition= skips it while companion.yaml leaves the vision to the companion)
 # It never starts the service, never overwrites a configuration or key file it was not given, and keeps a
 # `.bak` copy of a unit, rule or network file it replaces with different content (put local changes in a
 # drop-in: `systemctl edit companion`). The Python environment is not created here: install the package with
@@ -177,8 +179,10 @@ install_config() {
 }
 
 write_generated_files() {
-    sed "s#$DEFAULT_PREFIX/venv/bin/companion#$PREFIX/venv/bin/companion#" "$SRC/companion.service" \
-        >"$WORK/companion.service"
+    local unit
+    for unit in companion.service companion-vision.service; do
+        sed "s#$DEFAULT_PREFIX/venv/bin/companion#$PREFIX/venv/bin/companion#" "$SRC/$unit" >"$WORK/$unit"
+    done
     cat >"$WORK/companion.env" <<'EOF'
 # Environment of companion.service (systemd EnvironmentFile= syntax: KEY=value, one a line).
 # The configuration itself is /etc/companion/companion.yaml.
@@ -188,7 +192,10 @@ EOF
 
 install_system_files() {
     make_dir 0755 root root "$(target /etc/systemd/system)"
-    install_file 0644 root root "$WORK/companion.service" "$(target /etc/systemd/system/companion.service)"
+    local unit
+    for unit in companion.service companion-vision.service; do
+        install_file 0644 root root "$WORK/$unit" "$(target "/etc/systemd/system/$unit")"
+    done
     make_dir 0755 root root "$(target /etc/udev/rules.d)"
     install_file 0644 root root "$SRC/99-u2d2-latency.rules" "$(target /etc/udev/rules.d/99-u2d2-latency.rules)"
     if ((WITH_CAN)); then
@@ -205,7 +212,7 @@ activate() {
     if [[ -d /run/systemd/system ]]; then
         run systemctl daemon-reload
         if ((ENABLE)); then
-            run systemctl enable companion.service
+            run systemctl enable companion.service companion-vision.service
         fi
         if ((WITH_CAN)) && ! systemctl is-enabled --quiet systemd-networkd.service; then
             note "systemd-networkd is not enabled: 'systemctl enable --now systemd-networkd' to bring can0 up"
@@ -235,7 +242,7 @@ main() {
     install_config
     install_system_files
     activate
-    note "done; start with: systemctl start companion (status: systemctl status companion)"
+    note "done; start with: systemctl start companion-vision companion (status: systemctl status companion)"
 }
 
 main "$@"

@@ -22,8 +22,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SYSTEMD = REPO / "systemd"
 UNIT = SYSTEMD / "companion.service"
+VISION_UNIT = SYSTEMD / "companion-vision.service"
 INSTALL = SYSTEMD / "install.sh"
-SHIPPED = ("install.sh", "companion.service", "99-u2d2-latency.rules", "80-can0.network")
+SHIPPED = ("install.sh", "companion.service", "companion-vision.service", "99-u2d2-latency.rules", "80-can0.network")
+UNITS = ("companion.service", "companion-vision.service")
 # Commands that change the live system: in the tests they must never run (in --root mode) or only be printed
 # (in --dry-run mode).
 LIVE_COMMANDS = ("useradd", "usermod", "groupadd", "systemctl", "udevadm", "networkctl")
@@ -98,6 +100,32 @@ def test_every_non_obvious_line_has_a_comment_above_it() -> None:
         assert lines[index - 1].startswith("#"), f"{key}= has no comment saying why"
 
 
+def test_vision_unit_always_comes_back_with_its_own_watchdog_and_the_same_hardening() -> None:
+    unit = _parse(VISION_UNIT)
+    assert unit.sections() == ["Unit", "Service", "Install"]
+    service, companion = unit["Service"], _parse(UNIT)["Service"]
+    assert service["Type"] == "notify" and service["NotifyAccess"] == "main"
+    assert service["Restart"] == "always" and float(service["RestartSec"]) > 0
+    assert service["RestartPreventExitStatus"] == "2"  # a configuration mistake: a restart would not fix it
+    assert unit["Unit"]["StartLimitIntervalSec"] == "0"  # the vision stream never gives up
+    assert 0 < float(service["WatchdogSec"]) < float(companion["WatchdogSec"])
+    command = "/opt/companion/venv/bin/companion vision-bridge --config /etc/companion/companion.yaml"
+    assert service["ExecStart"] == command and service["ExecCondition"] == command + " --check"
+    assert "companion.service" not in unit["Unit"].get("Requires", "") + unit["Unit"].get("BindsTo", "")
+    shared = ("User", "Group", "SupplementaryGroups", "EnvironmentFile", "NoNewPrivileges", "CapabilityBoundingSet",
+              "ProtectSystem", "ProtectHome", "PrivateTmp", "DevicePolicy", "ProtectKernelTunables", "ProtectProc",
+              "RestrictNamespaces", "PrivateIPC", "SystemCallArchitectures", "SystemCallErrorNumber")  # fmt: skip
+    assert {key: service.get(key) for key in shared} == {key: companion.get(key) for key in shared}
+    assert set(_values(VISION_UNIT, "DeviceAllow")) == {"char-ttyACM rw", "char-ttyAMA rw", "char-ttyUSB rw"}
+    assert "AF_CAN" not in service["RestrictAddressFamilies"] and service["RestrictRealtime"] == "yes"
+    assert _values(VISION_UNIT, "SystemCallFilter") == _values(UNIT, "SystemCallFilter")
+    assert unit["Install"]["WantedBy"] == "multi-user.target"
+    lines = VISION_UNIT.read_text().splitlines()
+    for key in ("NotifyAccess", "WatchdogSec", "Restart", "StartLimitIntervalSec", "ExecCondition", "DevicePolicy"):
+        index = next(i for i, line in enumerate(lines) if line.startswith(f"{key}="))
+        assert lines[index - 1].startswith("#"), f"{key}= has no comment saying why"
+
+
 @pytest.fixture
 def verify_root(tmp_path: Path) -> Path:
     """A root holding systemd's own units, the unit as install.sh installs it, and a stand-in executable."""
@@ -116,9 +144,10 @@ def verify_root(tmp_path: Path) -> Path:
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze missing: apt-get install systemd")
-def test_systemd_analyze_verify_accepts_the_unit(verify_root: Path) -> None:
+@pytest.mark.parametrize("unit", UNITS)
+def test_systemd_analyze_verify_accepts_the_unit(verify_root: Path, unit: str) -> None:
     done = subprocess.run(
-        ["systemd-analyze", "verify", f"--root={verify_root}", "--man=no", "--generators=no", "companion.service"],
+        ["systemd-analyze", "verify", f"--root={verify_root}", "--man=no", "--generators=no", unit],
         capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
     complaints = [line for line in (done.stdout + done.stderr).splitlines() if "companion" in line]
@@ -126,12 +155,13 @@ def test_systemd_analyze_verify_accepts_the_unit(verify_root: Path) -> None:
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze missing: apt-get install systemd")
-def test_systemd_analyze_security_scores_the_unit_ok(verify_root: Path) -> None:
+@pytest.mark.parametrize("unit", UNITS)
+def test_systemd_analyze_security_scores_the_unit_ok(verify_root: Path, unit: str) -> None:
     done = subprocess.run(
-        ["systemd-analyze", "security", "--offline=true", f"--root={verify_root}", "--no-pager", "companion.service"],
+        ["systemd-analyze", "security", "--offline=true", f"--root={verify_root}", "--no-pager", unit],
         capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
-    score = re.search(r"Overall exposure level for companion\.service: ([0-9.]+)", done.stdout)
+    score = re.search(rf"Overall exposure level for {re.escape(unit)}: ([0-9.]+)", done.stdout)
     if score is None:
         pytest.skip(f"this systemd-analyze cannot score offline (needs systemd >= 250): {done.stderr.strip()}")
     # 0 = fully locked down, 10 = unprotected; systemd calls below 4 "OK". The unit scores 1.9 on systemd 252:
@@ -227,6 +257,7 @@ def test_dry_run_on_the_live_system_prints_user_creation_and_runs_nothing(guard:
     assert "+ usermod --append --groups dialout companion" in printed
     assert "+ install -d -m 0750 -o root -g companion /etc/companion" in printed
     assert "+ install -m 0644 -o root -g root " in printed and " /etc/systemd/system/companion.service" in printed
+    assert " /etc/systemd/system/companion-vision.service" in printed
 
 
 def _shipped_copy(tmp_path: Path, *, with_example: bool) -> Path:
@@ -263,6 +294,7 @@ def test_install_into_a_root_is_complete_idempotent_and_keeps_local_files(
         "companion/companion.env": 0o640,
         "companion/mavlink.key": 0o600,
         "systemd/system/companion.service": 0o644,
+        "systemd/system/companion-vision.service": 0o644,
         "udev/rules.d/99-u2d2-latency.rules": 0o644,
         "systemd/network/80-can0.network": 0o644,
     }
@@ -273,6 +305,11 @@ def test_install_into_a_root_is_complete_idempotent_and_keeps_local_files(
     unit = (etc / "systemd/system/companion.service").read_text()
     assert "ExecStart=/srv/companion/venv/bin/companion run --config /etc/companion/companion.yaml\n" in unit
     assert unit.replace("/srv/companion/", "/opt/companion/") == UNIT.read_text()
+    vision = (etc / "systemd/system/companion-vision.service").read_text()
+    assert (
+        "ExecStart=/srv/companion/venv/bin/companion vision-bridge --config /etc/companion/companion.yaml\n" in vision
+    )
+    assert vision.replace("/srv/companion/", "/opt/companion/") == VISION_UNIT.read_text()
     assert (etc / "udev/rules.d/99-u2d2-latency.rules").read_bytes() == (SYSTEMD / "99-u2d2-latency.rules").read_bytes()
 
     # Local edits to configuration survive; a key left world-readable is tightened; nothing is duplicated.
