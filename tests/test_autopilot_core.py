@@ -8,7 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from companion.geometry import quat_from_rotation_vector, quat_to_matrix, quat_to_rpy, rpy_to_quat
+from companion.geometry import (
+    quat_conjugate,
+    quat_from_rotation_vector,
+    quat_multiply,
+    quat_to_matrix,
+    quat_to_rotation_vector,
+    quat_to_rpy,
+    rpy_to_quat,
+)
 from companion.robot.description import DUCT_SIGNS_XY, ROTOR_SPIN_SIGNS, RobotDescription, load_robot_description
 from sitl.autopilot.attitude_control import AttitudeController, attitude_from_thrust
 from sitl.autopilot.autopilot import Autopilot, CommandResult, FlightMode
@@ -150,3 +158,38 @@ def test_commander_rules(robot: RobotDescription) -> None:
     assert any("offboard setpoints lost" in text for _, text in ap.events)
     roll, pitch, _ = quat_to_rpy(ap.estimator.quat)
     assert abs(roll) < 0.1 and abs(pitch) < 0.1
+
+
+def _tilted_hover_until_gnss(robot: RobotDescription, gnss_ctrl: int) -> tuple[Autopilot, np.ndarray, np.ndarray]:
+    """Hover still, pitched 3 degrees (an arm held forward does that), on exact IMU and 120 Hz vision for
+    2 s; then the vision stops and 10 Hz GNSS fixes (exact, 0.1 s late) arrive for 1 s. Returns the
+    autopilot, the true position and attitude."""
+    autopilot = Autopilot(robot, AutopilotParams(EKF2_GPS_CTRL=gnss_ctrl))
+    position, quat = np.array([0.3, -0.2, 1.0]), rpy_to_quat(np.array([0.0, math.radians(3.0), 0.4]))
+    specific_force = quat_to_matrix(quat).T @ np.array([0.0, 0.0, robot.environment.gravity_m_s2])
+    for k in range(1, 751):
+        t = k / 250
+        autopilot.on_imu(t, np.zeros(3), specific_force)
+        if t <= 2.0 and k % 2 == 0:
+            autopilot.on_vision(t, position, quat)
+        if t > 2.0 and k % 25 == 0:
+            autopilot.on_gnss(t - 0.1, position, float(quat_to_rpy(quat)[2]))
+    return autopilot, position, quat
+
+
+def test_gnss_taking_over_in_flight_keeps_the_attitude_the_vision_left(robot: RobotDescription) -> None:
+    autopilot, position, quat = _tilted_hover_until_gnss(robot, gnss_ctrl=7)
+    assert any("GNSS aiding started" in text for _, text in autopilot.events)
+    est = autopilot.estimator
+    tilt_error = np.linalg.norm(quat_to_rotation_vector(quat_multiply(quat_conjugate(quat), est.quat)))
+    assert math.degrees(tilt_error) < 0.1  # a reset to level would leave the whole 3 degrees
+    np.testing.assert_allclose(est.position, position, atol=0.005)
+    np.testing.assert_allclose(est.velocity, np.zeros(3), atol=0.01)
+    assert est.position_valid
+
+
+def test_without_gnss_the_vision_loss_leaves_dead_reckoning_and_no_position(robot: RobotDescription) -> None:
+    autopilot, position, _ = _tilted_hover_until_gnss(robot, gnss_ctrl=0)
+    assert not any("GNSS" in text for _, text in autopilot.events)
+    assert not autopilot.estimator.position_valid  # 1 s without any fix: beyond the aiding timeout
+    np.testing.assert_allclose(autopilot.estimator.position, position, atol=0.005)  # exact IMU: no drift

@@ -154,9 +154,14 @@ class Autopilot:
         est = self.estimator
         if not self._gnss_seen:
             self._gnss_seen = True
-            est.reset(capture_time_s, position_m, quat_from_rotation_vector(np.array([0.0, 0.0, yaw_rad])))
             self._event(capture_time_s, "EKF: GNSS aiding started")
-            return
+            if not self._vision_seen:  # never aided: initialise on the fix, level, at rest (on the ground)
+                est.reset(capture_time_s, position_m, quat_from_rotation_vector(np.array([0.0, 0.0, yaw_rad])))
+                return
+            # In flight, after the vision was lost: the attitude, velocity and biases the vision left are
+            # good; resetting them (level, at rest) made the attitude loop fly the hover tilt as an error
+            # (measured in the soak: 0.35 m towards the wall within a second). The fix is fused below,
+            # dead-beat after the outage (Estimator MAX_FIX_INTERVAL_S), like EKF2's position reset.
         mask = FixMask(horizontal=bool(self.params.EKF2_GPS_CTRL & 1), vertical=bool(self.params.EKF2_GPS_CTRL & 2))
         est.fuse_position(capture_time_s, np.asarray(position_m, float), mask)
         est.fuse_yaw(capture_time_s, yaw_rad)
