@@ -34,6 +34,7 @@ import os
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -111,7 +112,11 @@ class Flight:
 IN_CONTACT = "mission: step 2:contact"
 STOP_AFTER_HANDOVER = SendSignal("companion: failsafe STOP_STREAMING", 4.0, signal.SIGTERM)
 FLIGHTS: dict[str, Flight] = {  # in the order of the tests below, which wait for them in turn
-    "mocap_stale": Flight("failsafe-contact", "fs-mocap-dropout", failsafe={"mocap_stale_frames": 12}),
+    # The lab's autopilot configuration (README, PX4 parameters): no GNSS indoors, so the autopilot holds on
+    # the last pose it fused and its IMU, as the row says, not on a 5 cm-noisy simulated GNSS.
+    "mocap_stale": Flight(
+        "failsafe-contact", "fs-mocap-dropout", failsafe={"mocap_stale_frames": 12}, gcs_params={"EKF2_GPS_CTRL": 0}
+    ),
     "pose_jump": Flight("failsafe-hover", "fs-rigid-body-swap"),
     "body_swap": Flight("failsafe-hover", "fs-body-swap"),
     "fc_heartbeat_lost": Flight("failsafe-hover", "fs-autopilot-reboot", send=STOP_AFTER_HANDOVER),
@@ -125,7 +130,7 @@ FLIGHTS: dict[str, Flight] = {  # in the order of the tests below, which wait fo
     "servo_hw_error": Flight("failsafe-contact", "fs-servo-overload"),
     "servo_bus_timeout": Flight("failsafe-contact", "fs-servo-bus-silence", failsafe={"servo_timeout_streak": 10}),
     "force_over_limit": Flight("failsafe-contact", "fs-force-over-limit"),
-    "wall_too_close": Flight("failsafe-contact", "fs-wind-gust"),
+    "wall_too_close": Flight("failsafe-side-wall", "fs-side-gust"),
     "sigterm": Flight("failsafe-contact", send=SendSignal(IN_CONTACT, 2.0, signal.SIGTERM)),
     "operator_abort": Flight("failsafe-contact", send=SendSignal(IN_CONTACT, 2.0, signal.SIGUSR1)),
     "sigkill": Flight("failsafe-contact", send=SendSignal(IN_CONTACT, 2.0, signal.SIGKILL), sigkill=True),
@@ -214,7 +219,8 @@ class GroundStation(threading.Thread):
             if pending and self.trace.heartbeats and time.monotonic() - last_param_s > 0.5:
                 last_param_s = time.monotonic()
                 for name, value in pending.items():
-                    msg = self.mav.param_set_encode(1, 1, name.encode(), value, self.mavlink2.MAV_PARAM_TYPE_REAL32)
+                    wire, kind = _param_wire(value, self.mavlink2)
+                    msg = self.mav.param_set_encode(1, 1, name.encode(), wire, kind)
                     self.sock.sendto(msg.pack(self.mav), source)
 
     def _record(self, msg: Any) -> None:
@@ -226,13 +232,23 @@ class GroundStation(threading.Thread):
             self.trace.texts.append((now, msg.text))
         elif kind == "PARAM_VALUE":
             name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
-            if name in self.params and abs(msg.param_value - self.params[name]) < 1e-6:
-                self.trace.params_confirmed[name] = msg.param_value
+            value = msg.param_value
+            if msg.param_type == self.mavlink2.MAV_PARAM_TYPE_INT32:  # PX4 encodes int32 byte-wise
+                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            if name in self.params and abs(value - self.params[name]) < 1e-6:
+                self.trace.params_confirmed[name] = value
 
     def close(self) -> None:
         self.stopping.set()
         self.join(2.0)
         self.sock.close()
+
+
+def _param_wire(value: float, mavlink2: Any) -> tuple[float, int]:
+    """A parameter value as PARAM_SET carries it: an int as PX4's byte-wise encoded INT32, else REAL32."""
+    if isinstance(value, int):
+        return struct.unpack("<f", struct.pack("<i", value))[0], mavlink2.MAV_PARAM_TYPE_INT32
+    return float(value), mavlink2.MAV_PARAM_TYPE_REAL32
 
 
 class MocapObserver(threading.Thread):
@@ -862,13 +878,23 @@ def test_force_over_limit(fleet: Fleet) -> None:
 
 
 def test_wall_too_close(fleet: Fleet) -> None:
+    """Beside a wall that runs along the flight direction, a sideways gust pushes the ducts inside d_safe
+    with the tool nowhere near the wall (a gust mid-contact trips FORCE_OVER_LIMIT first: the tool braces
+    the platform): the platform backs away along the normal, clears d_safe + margin, holds, then lands."""
     r = fleet.result("wall_too_close")
-    t = _assert_backs_away(r, "wall_too_close")
+    assert_failsafe_exit(r)
+    t, state = assert_fired(r, "wall_too_close", None)
+    gust_s = 2.0  # tests/faults/fs-side-gust.yaml
+    assert r.hover_fault_s() <= t <= r.hover_fault_s() + gust_s, (r.hover_fault_s(), r.describe())
+    assert state == "BACK_AWAY", r.describe()
     tt, _, _, d = truth(r)
+    seen = np.isfinite(d)
     clear = DEFAULTS.wall_distance_min_m + DEFAULTS.wall_margin_m
+    assert np.nanmin(d[tt < r.hover_fault_s()]) >= DEFAULTS.wall_distance_min_m, r.describe()  # the nominal hold
     later = tt > t + DEFAULTS.back_away_timeout_s
-    assert np.all(d[later & np.isfinite(d)] >= clear), r.describe()
-    assert np.nanmin(d) > 0.1, r.describe()  # dipped inside d_safe, nowhere near touching
+    assert later.any() and np.all(d[later & seen] >= clear), r.describe()
+    assert np.nanmin(d) > load_robot_description().rotors.radius_m, r.describe()  # no rotor reaches the wall
+    assert_lands_and_disarms(r, t, within_s=TEST_FAILSAFE["hold_timeout_s"] + 15.0)
 
 
 def test_sigterm(fleet: Fleet) -> None:
