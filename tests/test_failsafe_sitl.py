@@ -11,7 +11,8 @@ mission that flies out of its own geofence, an NMPC failure window (the schedule
 by `companion.runtime.sitl_session`), refused OFFBOARD requests (a ground station sets COM_OF_LOSS_T to 0,
 so the autopilot never sees a live setpoint stream), and signals sent to the companion process when its
 log says the tool is on the wall (SIGTERM; SIGUSR1, the operator's abort; SIGKILL, in a flight of its own
-where the test runs the world and `companion run` itself and watches the autopilot take over).
+where the test runs the world, the vision bridge and `companion run` itself and watches the autopilot take
+over).
 
 What each test reads: the flight log (mocap pose, setpoints, force, joints, the autopilot's modes and
 status texts, the companion's events such as "failsafe BACK_AWAY: force_stale"), the process's exit code
@@ -411,12 +412,13 @@ def fly(name: str, flight: Flight, folder: Path, stop: threading.Event) -> Fligh
 
 
 def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event) -> FlightResult:
-    """The world and `companion run` as two processes; SIGKILL the companion mid-contact; watch the world
-    (its mocap stream and its autopilot's heartbeats) for a while after."""
+    """The world, the vision bridge and `companion run` as three processes, as on the robot (the bridge
+    forwards the mocap to the autopilot over a vision link of its own); SIGKILL the companion mid-contact;
+    watch the world (its mocap stream and its autopilot's heartbeats) for a while after."""
     from companion.runtime.sitl_session import runtime_config
 
     folder.mkdir(parents=True, exist_ok=True)
-    offboard, gcs_port = free_udp_port(), free_udp_port()
+    offboard, gcs_port, vision_port = free_udp_port(), free_udp_port(), free_udp_port()
     mission = MISSIONS / f"{flight.mission}.yaml"
     endpoints_file = folder / "endpoints.json"
     start = time.monotonic()
@@ -424,11 +426,14 @@ def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event
     gcs.start()
     world_log = open(folder / "world.txt", "w", encoding="utf-8")  # noqa: SIM115 (closed in finally)
     world = subprocess.Popen([str(SITL), "up", "--endpoints", str(endpoints_file), "--mission", str(mission),
-                              "--offboard-port", str(offboard), "--gcs-port", str(gcs_port)],
+                              "--offboard-port", str(offboard), "--gcs-port", str(gcs_port),
+                              "--vision-port", str(vision_port)],
                              stdout=world_log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent())  # fmt: skip
     observer: MocapObserver | None = None
     companion: subprocess.Popen[str] | None = None
     watcher: LogWatcher | None = None
+    bridge: subprocess.Popen[str] | None = None
+    bridge_log: LogWatcher | None = None
     sent = None
     notes: list[str] = []
     try:
@@ -441,7 +446,17 @@ def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event
         observer.start()
         links = runtime_config(endpoints, folder / "runs").model_dump(mode="json", include={"links", "log_dir"})
         links["flight_log"] = {"source": "sitl"}
+        links["links"]["vision_bridge"]["enabled"] = True  # the bridge forwards the vision, the companion not
         config = _config_file(folder, flight, links)
+        bridge = subprocess.Popen([str(COMPANION), "-v", "vision-bridge", "--config", str(config)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=folder,
+                                  preexec_fn=die_with_parent())  # fmt: skip
+        bridge_log = LogWatcher(bridge.stderr)
+        bridge_log.start()
+        while bridge_log.first("vision bridge: ready") is None:
+            if bridge.poll() is not None or time.monotonic() - start > 90.0 or stop.is_set():
+                raise RuntimeError(f"the vision bridge did not come up ({bridge.poll()}): {bridge_log.text()[-2000:]}")
+            time.sleep(0.1)
         companion = subprocess.Popen([str(COMPANION), "-v", "run", "--config", str(config), "--mission", str(mission)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=folder,
                                      preexec_fn=die_with_parent())  # fmt: skip
@@ -450,6 +465,8 @@ def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event
         sent = _watch(companion, watcher, flight.send) if not stop.is_set() else None
         if sent is not None:
             time.sleep(6.0)  # the autopilot's offboard-loss failsafe (COM_OF_LOSS_T = 1 s) and a hold after it
+        if bridge.poll() is not None:
+            notes.append(f"the vision bridge died with the companion ({bridge.returncode})")
     except RuntimeError as exc:
         notes.append(str(exc))
     finally:
@@ -457,6 +474,13 @@ def _fly_and_kill(name: str, flight: Flight, folder: Path, stop: threading.Event
             _stop(companion)
         if watcher is not None:
             watcher.join(5.0)
+        if bridge is not None:
+            _stop(bridge)
+            if bridge.returncode != 0:
+                notes.append(f"the vision bridge did not stop cleanly ({bridge.returncode})")
+        if bridge_log is not None:
+            bridge_log.join(5.0)
+            (folder / "bridge.txt").write_text(bridge_log.text(), encoding="utf-8")
         if observer is not None:
             observer.close()
         gcs.close()
@@ -960,8 +984,9 @@ def test_sigkill(fleet: Fleet) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="measured: the autopilot's hold on GNSS (vision gone) sways ~0.1 m "
-    "and brings the ducts to 0.10-0.15 m of the wall within 4 s of the kill",
+    reason="measured with the vision bridge (3 runs): the hold on the mocap stays at 0.219 m or more, but "
+    "0.4-0.7 s after the kill the ducts dip to 0.208-0.212 m: the arm goes limp (the servos' bus watchdog) "
+    "while the autopilot still flies the last setpoint, with its contact feed-forward, until COM_OF_LOSS_T",
 )
 def test_sigkill_keeps_d_safe(fleet: Fleet) -> None:
     """The matrix's promise for a dead companion: duct-wall distance >= d_safe under the autopilot alone."""
