@@ -193,3 +193,28 @@ def test_without_gnss_the_vision_loss_leaves_dead_reckoning_and_no_position(robo
     assert not any("GNSS" in text for _, text in autopilot.events)
     assert not autopilot.estimator.position_valid  # 1 s without any fix: beyond the aiding timeout
     np.testing.assert_allclose(autopilot.estimator.position, position, atol=0.005)  # exact IMU: no drift
+
+
+def test_the_hold_setpoint_follows_the_estimate_reset_when_the_vision_returns(robot: RobotDescription) -> None:
+    """Vision lost for 1 s on an IMU whose accelerometer reads 0.06 m/s^2 too much along x: the estimate
+    drifts; when the vision returns the estimate jumps back, and the hold setpoint moves with it (as PX4
+    handles an estimator reset) so that the vehicle is not sent to fly the jump."""
+    autopilot = Autopilot(robot, AutopilotParams(EKF2_GPS_CTRL=0))
+    position, quat = np.array([0.1, 0.0, 1.0]), rpy_to_quat(np.array([0.0, 0.0, 0.0]))
+    level = np.array([0.0, 0.0, robot.environment.gravity_m_s2])
+    autopilot.state.hold_position_m = position.copy()
+    offsets = []
+    for k in range(1, 1001):
+        t = k / 250
+        biased = t > 2.0 and t <= 3.0
+        autopilot.on_imu(t, np.zeros(3), level + (np.array([0.06, 0.0, 0.0]) if biased else 0.0))
+        if (t <= 2.0 or t > 3.0) and k % 2 == 0:
+            autopilot.on_vision(t, position, quat)
+        offsets.append(autopilot.state.hold_position_m - autopilot.estimator.position)
+    est = autopilot.estimator
+    np.testing.assert_allclose(est.position, position, atol=0.002)  # the vision is back in charge
+    drift = offsets[749] - offsets[499]  # the outage: the estimate drifted away from the hold point
+    assert drift[0] < -0.02
+    # From the last dead-reckoned sample to the end, the setpoint seen from the estimate is unchanged:
+    # the reset was carried into the hold point (without it, the offset would jump back by the drift).
+    np.testing.assert_allclose(offsets[-1], offsets[749], atol=0.003)

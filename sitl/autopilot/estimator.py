@@ -41,7 +41,7 @@ HISTORY_S = 0.3
 POSITION_POLE_RADPS = 5.0
 # Fix intervals the position gains are designed for (s). Below: fixes faster than 1 kHz are treated as
 # 1 kHz (small gains, still stable). Above: a gap longer than the aiding timeout is an outage, not a
-# sampling period; the first fix after it is corrected as at 2 Hz (nearly dead-beat).
+# sampling period; the first fix after it resets the position (see Estimator._correct_position).
 MIN_FIX_INTERVAL_S = 1e-3
 MAX_FIX_INTERVAL_S = 0.5
 # Attitude and gyro-bias correction rates from vision attitude (1/s).
@@ -234,15 +234,23 @@ class Estimator:
     def _correct_position(
         self, capture_time_s: float, past_position: np.ndarray, position_m: np.ndarray, mask: FixMask
     ) -> None:
-        interval = min(max(capture_time_s - self._last_position_fix_s, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
+        gap = capture_time_s - self._last_position_fix_s
+        interval = min(max(gap, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
         self._last_position_fix_s = max(self._last_position_fix_s, capture_time_s)
         error = position_m - past_position
         if not mask.horizontal:
             error[0:2] = 0.0
         if not mask.vertical:
             error[2] = 0.0
-        k_p, k_v, k_b = position_correction_gains(interval)
-        dp, dv, da = k_p * error, k_v * error, k_b * error
+        if gap > AIDING_TIMEOUT_S:
+            # The first fix after an outage: the position is reset to it, as EKF2 resets on a fix after its
+            # aiding timed out; velocity and bias are left to the fixes that follow. The observer's own
+            # step from one fix after a dead-reckoned second (velocity 2.7/s x the error) kicked the
+            # autopilot's hold by 4 cm towards the wall in SITL (MOCAP_STALE row, 1 s dropout).
+            dp, dv, da = error, np.zeros(3), np.zeros(3)
+        else:
+            k_p, k_v, k_b = position_correction_gains(interval)
+            dp, dv, da = k_p * error, k_v * error, k_b * error
         self.accel_bias_world = self.accel_bias_world - da
 
         # The correction, made at the capture time, has since moved every later state: the buffered
