@@ -272,7 +272,7 @@ def test_the_first_fix_after_an_outage_resets_the_position_and_leaves_velocity_a
         est.predict(k / 200, np.zeros(3), GRAVITY_REACTION + np.array([0.1, 0.0, 0.0]))
     assert not est.position_valid and 0.04 < est.position[0] < 0.06
     velocity, bias = est.velocity.copy(), est.accel_bias_world.copy()
-    assert est.fuse_position(1.0, true_position)
+    assert est.fuse_position(1.0, true_position, reset_after_outage=True)
     np.testing.assert_allclose(est.position, true_position, atol=1e-12)
     np.testing.assert_array_equal(est.velocity, velocity)
     np.testing.assert_array_equal(est.accel_bias_world, bias)

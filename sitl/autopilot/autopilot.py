@@ -162,20 +162,18 @@ class Autopilot:
                 return
             # In flight, after the vision was lost: the attitude, velocity and biases the vision left are
             # good; resetting them (level, at rest) made the attitude loop fly the hover tilt as an error
-            # (measured in the soak: 0.35 m towards the wall within a second). The fix is fused below: after
-            # the outage it resets the position alone (Estimator._correct_position), like EKF2's reset.
+            # (measured in the soak: 0.35 m towards the wall within a second). The fix is fused below,
+            # dead-beat after the outage (Estimator MAX_FIX_INTERVAL_S).
         mask = FixMask(horizontal=bool(self.params.EKF2_GPS_CTRL & 1), vertical=bool(self.params.EKF2_GPS_CTRL & 2))
-        before = self._estimate_before_fix()
         est.fuse_position(capture_time_s, np.asarray(position_m, float), mask)
         est.fuse_yaw(capture_time_s, yaw_rad)
-        self._shift_hold_after_reset(before)
 
     def _estimate_before_fix(self) -> np.ndarray | None:
         """The position estimate before a fix that ends an outage (None while aided)."""
         return None if self.estimator.position_valid else self.estimator.position.copy()
 
     def _shift_hold_after_reset(self, before_m: np.ndarray | None) -> None:
-        """The first fix after an outage resets the position estimate. PX4 shifts its hold setpoint by a
+        """The first vision fix after an outage resets the position estimate. PX4 shifts its hold setpoint by a
         reset's delta, so the vehicle stays where it is instead of flying the jump (measured in SITL before:
         a 1 s mocap dropout in contact ended in a 7.5 cm surge towards the wall as the vision came back)."""
         if before_m is not None:

@@ -41,7 +41,8 @@ HISTORY_S = 0.3
 POSITION_POLE_RADPS = 5.0
 # Fix intervals the position gains are designed for (s). Below: fixes faster than 1 kHz are treated as
 # 1 kHz (small gains, still stable). Above: a gap longer than the aiding timeout is an outage, not a
-# sampling period; the first fix after it resets the position (see Estimator._correct_position).
+# sampling period; the first fix after it is corrected as at 2 Hz (nearly dead-beat), a vision fix resets
+# the position (see Estimator._correct_position).
 MIN_FIX_INTERVAL_S = 1e-3
 MAX_FIX_INTERVAL_S = 0.5
 # Attitude and gyro-bias correction rates from vision attitude (1/s).
@@ -189,13 +190,16 @@ class Estimator:
         """Buffered (position, velocity, quaternion) at `t_s`; None if `t_s` predates the history."""
         return self._history.state_at(t_s)
 
-    def fuse_position(self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask()) -> bool:
-        """Fuse a delayed position fix; False if it was too old to fuse."""
+    def fuse_position(
+        self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask(), reset_after_outage: bool = False
+    ) -> bool:
+        """Fuse a delayed position fix; False if it was too old to fuse. `reset_after_outage`: see
+        `_correct_position` (GNSS keeps the observer's step: its first fix is 5 cm-noisy)."""
         past = self._state_at(capture_time_s)
         if past is None:
             self.rejected_stale_fixes += 1
             return False
-        self._correct_position(capture_time_s, past[0], position_m, mask)
+        self._correct_position(capture_time_s, past[0], position_m, mask, reset_after_outage)
         return True
 
     def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
@@ -222,17 +226,23 @@ class Estimator:
     def fuse_pose(
         self, capture_time_s: float, position_m: np.ndarray, quaternion_wxyz: np.ndarray, mask: FixMask = FixMask()
     ) -> bool:
-        """Fuse a delayed pose fix (vision): position and attitude against the same buffered state."""
+        """Fuse a delayed pose fix (vision): position and attitude against the same buffered state; the first
+        one after an outage resets the position (see `_correct_position`)."""
         past = self._state_at(capture_time_s)
         if past is None:
             self.rejected_stale_fixes += 1
             return False
-        self._correct_position(capture_time_s, past[0], position_m, mask)
+        self._correct_position(capture_time_s, past[0], position_m, mask, reset_after_outage=True)
         self._correct_attitude(capture_time_s, past[2], quaternion_wxyz, mask.yaw)
         return True
 
     def _correct_position(
-        self, capture_time_s: float, past_position: np.ndarray, position_m: np.ndarray, mask: FixMask
+        self,
+        capture_time_s: float,
+        past_position: np.ndarray,
+        position_m: np.ndarray,
+        mask: FixMask,
+        reset_after_outage: bool = False,
     ) -> None:
         gap = capture_time_s - self._last_position_fix_s
         interval = min(max(gap, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
@@ -242,11 +252,13 @@ class Estimator:
             error[0:2] = 0.0
         if not mask.vertical:
             error[2] = 0.0
-        if gap > AIDING_TIMEOUT_S:
-            # The first fix after an outage: the position is reset to it, as EKF2 resets on a fix after its
-            # aiding timed out; velocity and bias are left to the fixes that follow. The observer's own
-            # step from one fix after a dead-reckoned second (velocity 2.7/s x the error) kicked the
-            # autopilot's hold by 4 cm towards the wall in SITL (MOCAP_STALE row, 1 s dropout).
+        if reset_after_outage and gap > AIDING_TIMEOUT_S:
+            # The first vision fix after an outage: the position is reset to it, as EKF2 resets on a fix
+            # after its aiding timed out; velocity and bias are left to the fixes that follow. The
+            # observer's own step from one fix after a dead-reckoned second (velocity 2.7/s x the error)
+            # kicked the autopilot's hold by 4 cm towards the wall in SITL (MOCAP_STALE row, 1 s dropout).
+            # Not for GNSS: reset to its first, 5 cm-noisy fix, the reboot row's hold swung 0.45 m (0.20 m
+            # with the observer's step), measured twice each.
             dp, dv, da = error, np.zeros(3), np.zeros(3)
         else:
             k_p, k_v, k_b = position_correction_gains(interval)
