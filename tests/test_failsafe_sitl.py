@@ -983,10 +983,11 @@ def test_sigkill(fleet: Fleet) -> None:
 
 
 @pytest.mark.xfail(
-    strict=True,
-    reason="measured with the vision bridge (3 runs): the hold on the mocap stays at 0.219 m or more, but "
-    "0.4-0.7 s after the kill the ducts dip to 0.208-0.212 m: the arm goes limp (the servos' bus watchdog) "
-    "while the autopilot still flies the last setpoint, with its contact feed-forward, until COM_OF_LOSS_T",
+    strict=False,
+    reason="intermittent, measured with the vision bridge: the ducts close in by 1.1-1.8 cm 0.3-0.7 s after "
+    "the kill, to 0.208-0.212 m in 3 of 4 runs (the fourth started at 0.240 m): the arm goes limp (the servos' "
+    "bus watchdog, 0.25 s) while the autopilot still flies the last setpoint with its contact feed-forward; "
+    "without the feed-forward they only move away (docs/design.md decision 20)",
 )
 def test_sigkill_keeps_d_safe(fleet: Fleet) -> None:
     """The matrix's promise for a dead companion: duct-wall distance >= d_safe under the autopilot alone."""
