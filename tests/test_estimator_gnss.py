@@ -263,7 +263,7 @@ def test_delayed_vision_fusion_keeps_its_accuracy(vision_hz: float) -> None:
 
 def test_the_first_fix_after_an_outage_resets_the_position_and_leaves_velocity_and_bias() -> None:
     """1 s without fixes on an accelerometer reading 0.1 m/s^2 too much along x: the estimate drifts 5 cm.
-    The next fix (beyond the aiding timeout) puts the position on it and leaves the velocity and the bias
+    The next vision fix (beyond the aiding timeout) puts the position on it and leaves the velocity and the bias
     to the fixes that follow, instead of a one-fix guess at them."""
     true_position = np.array([0.0, 0.0, 1.0])
     est = Estimator(G)
@@ -272,7 +272,7 @@ def test_the_first_fix_after_an_outage_resets_the_position_and_leaves_velocity_a
         est.predict(k / 200, np.zeros(3), GRAVITY_REACTION + np.array([0.1, 0.0, 0.0]))
     assert not est.position_valid and 0.04 < est.position[0] < 0.06
     velocity, bias = est.velocity.copy(), est.accel_bias_world.copy()
-    assert est.fuse_position(1.0, true_position, reset_after_outage=True)
+    assert est.fuse_pose(1.0, true_position, np.array([1.0, 0.0, 0.0, 0.0]))  # a vision fix
     np.testing.assert_allclose(est.position, true_position, atol=1e-12)
     np.testing.assert_array_equal(est.velocity, velocity)
     np.testing.assert_array_equal(est.accel_bias_world, bias)

@@ -190,16 +190,13 @@ class Estimator:
         """Buffered (position, velocity, quaternion) at `t_s`; None if `t_s` predates the history."""
         return self._history.state_at(t_s)
 
-    def fuse_position(
-        self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask(), reset_after_outage: bool = False
-    ) -> bool:
-        """Fuse a delayed position fix; False if it was too old to fuse. `reset_after_outage`: see
-        `_correct_position` (GNSS keeps the observer's step: its first fix is 5 cm-noisy)."""
+    def fuse_position(self, capture_time_s: float, position_m: np.ndarray, mask: FixMask = FixMask()) -> bool:
+        """Fuse a delayed position fix (GNSS); False if it was too old to fuse."""
         past = self._state_at(capture_time_s)
         if past is None:
             self.rejected_stale_fixes += 1
             return False
-        self._correct_position(capture_time_s, past[0], position_m, mask, reset_after_outage)
+        self._correct_position(capture_time_s, past[0], position_m, mask)
         return True
 
     def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
@@ -257,8 +254,8 @@ class Estimator:
             # after its aiding timed out; velocity and bias are left to the fixes that follow. The
             # observer's own step from one fix after a dead-reckoned second (velocity 2.7/s x the error)
             # kicked the autopilot's hold by 4 cm towards the wall in SITL (MOCAP_STALE row, 1 s dropout).
-            # Not for GNSS: reset to its first, 5 cm-noisy fix, the reboot row's hold swung 0.45 m (0.20 m
-            # with the observer's step), measured twice each.
+            # Not for GNSS (its first fix is 5 cm-noisy): with the reset the reboot row's hold swung 0.45 and
+            # 0.47 m, with the observer's step 0.20-0.42 m (2 and 4 flights).
             dp, dv, da = error, np.zeros(3), np.zeros(3)
         else:
             k_p, k_v, k_b = position_correction_gains(interval)
