@@ -109,7 +109,7 @@ def _forget_channel(channel: foxglove.Channel) -> None:
     """Drop a closed channel from foxglove-sdk's module-level registry (`foxglove.channel._channels_by_id`,
     the look-up of `foxglove.log`): the SDK (0.30) adds every `foxglove.Channel` to it and never removes
     one, not even on `close()`, so each writer's JSON channels and their schemas stayed alive for the life
-    of the process (the soak's 8 channels, ~15 kB, per cycle)."""
+    of the process (the soak's 8 channels, ~15 kB, per cycle). A typed channel is not in it: nothing done."""
     registry = getattr(foxglove.channel, "_channels_by_id", None)
     if isinstance(registry, dict) and registry.get(channel.id()) is channel:
         del registry[channel.id()]
@@ -179,9 +179,7 @@ class FlightLogWriter:
             channels.append(self._truth)
         for channel in channels:
             channel.close()
-        for channel in [*self._json.values(), self._truth]:
-            if channel is not None:
-                _forget_channel(channel)
+            _forget_channel(channel)
 
     def __enter__(self) -> FlightLogWriter:
         return self
