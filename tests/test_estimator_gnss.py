@@ -271,9 +271,11 @@ def test_the_first_fix_after_an_outage_resets_the_position_and_leaves_velocity_a
     for k in range(1, 201):
         est.predict(k / 200, np.zeros(3), GRAVITY_REACTION + np.array([0.1, 0.0, 0.0]))
     assert not est.position_valid and 0.04 < est.position[0] < 0.06
-    velocity, bias = est.velocity.copy(), est.accel_bias_world.copy()
+    velocity, bias, drifted = est.velocity.copy(), est.accel_bias_world.copy(), est.position.copy()
     assert est.fuse_pose(1.0, true_position, np.array([1.0, 0.0, 0.0, 0.0]))  # a vision fix
     np.testing.assert_allclose(est.position, true_position, atol=1e-12)
+    assert est.position_resets == 1
+    np.testing.assert_allclose(est.last_position_reset_m, true_position - drifted, atol=1e-12)
     np.testing.assert_array_equal(est.velocity, velocity)
     np.testing.assert_array_equal(est.accel_bias_world, bias)
     assert est.position_valid

@@ -144,9 +144,13 @@ class Autopilot:
             self.estimator.reset(t, position_m, quaternion_wxyz)
             self._event(t, "EKF: vision aiding started")
             return
-        before = self._estimate_before_fix()
+        resets = self.estimator.position_resets
         self.estimator.fuse_pose(t, np.asarray(position_m, float), np.asarray(quaternion_wxyz, float), self._fix_mask)
-        self._shift_hold_after_reset(before)
+        if self.estimator.position_resets != resets:
+            # The first vision fix after an outage reset the estimate. PX4 shifts its hold setpoint by a
+            # reset's delta, so the vehicle stays where it is instead of flying the jump (measured in SITL
+            # before: a 1 s mocap dropout in contact ended in a 7.5 cm surge towards the wall).
+            self.state.hold_position_m = self.state.hold_position_m + self.estimator.last_position_reset_m
 
     def on_gnss(self, capture_time_s: float, position_m: np.ndarray, yaw_rad: float) -> None:
         """Simulated GNSS position and magnetometer heading, as PX4 SITL fuses its simulated GPS and mag.
@@ -167,17 +171,6 @@ class Autopilot:
         mask = FixMask(horizontal=bool(self.params.EKF2_GPS_CTRL & 1), vertical=bool(self.params.EKF2_GPS_CTRL & 2))
         est.fuse_position(capture_time_s, np.asarray(position_m, float), mask)
         est.fuse_yaw(capture_time_s, yaw_rad)
-
-    def _estimate_before_fix(self) -> np.ndarray | None:
-        """The position estimate before a fix that ends an outage (None while aided)."""
-        return None if self.estimator.position_valid else self.estimator.position.copy()
-
-    def _shift_hold_after_reset(self, before_m: np.ndarray | None) -> None:
-        """The first vision fix after an outage resets the position estimate. PX4 shifts its hold setpoint by a
-        reset's delta, so the vehicle stays where it is instead of flying the jump (measured in SITL before:
-        a 1 s mocap dropout in contact ended in a 7.5 cm surge towards the wall as the vision came back)."""
-        if before_m is not None:
-            self.state.hold_position_m = self.state.hold_position_m + (self.estimator.position - before_m)
 
     def _vision_active(self, t_s: float) -> bool:
         return self._vision_seen and t_s - self._last_vision_s < AIDING_TIMEOUT_S

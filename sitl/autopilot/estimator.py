@@ -123,6 +123,10 @@ class Estimator:
         self._last_attitude_fix_s = -math.inf
         self._history = StateHistory()
         self.rejected_stale_fixes = 0
+        self.position_resets = 0
+        """Position resets so far (the first vision fix after an outage), as EKF2 counts them..."""
+        self.last_position_reset_m = np.zeros(3)
+        """...and how far the last one moved the estimate: what a hold setpoint must move with."""
 
     # --- prediction -----------------------------------------------------------------------------------
 
@@ -257,6 +261,8 @@ class Estimator:
             # Not for GNSS (its first fix is 5 cm-noisy): with the reset the reboot row's hold swung 0.45 and
             # 0.47 m, with the observer's step 0.20-0.42 m (2 and 4 flights).
             dp, dv, da = error, np.zeros(3), np.zeros(3)
+            self.position_resets += 1
+            self.last_position_reset_m = dp.copy()
         else:
             k_p, k_v, k_b = position_correction_gains(interval)
             dp, dv, da = k_p * error, k_v * error, k_b * error
