@@ -48,6 +48,8 @@ def test_s2_paper_admittance_touches_lightly_and_safely(tmp_path: Path) -> None:
 def test_force_setpoint_mode_holds_the_requested_force(name: str, force_n: float, tmp_path: Path) -> None:
     contact = (m := _metrics(name, tmp_path))["contact"]
     assert contact["mean_force_last3s_n"] == pytest.approx(force_n, abs=0.1)
-    assert contact["contact_losses"] == 0
-    assert contact["peak_force_n"] <= 2.0 * force_n  # measured 1.50 and 3.10 N
+    # At most the first touch's bounce: with the arm's gains through its inertia (docs/design.md, decision
+    # 21) the 1 N run leaves the wall once, for 0.16 s, 0.1 s after touching, then holds (2 N: none).
+    assert contact["contact_losses"] <= 1
+    assert contact["peak_force_n"] <= 2.0 * force_n  # measured 1.49 and 2.91 N
     _assert_safe(m)

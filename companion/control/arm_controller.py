@@ -5,9 +5,13 @@ platform motion (Pinocchio's recursive Newton-Euler with the floating base, E40)
 u_fb = K_P (q_r - q) + K_D (qdot_r - qdot) (E41). The torque becomes a servo goal current through the
 torque constant, clipped at the servo's current limit.
 
-The PD gains are derived, not typed: a bandwidth and a damping ratio per joint, scaled by each joint's
-own inertia at the home posture (the diagonal of the arm's mass matrix), so that every joint responds
-alike although joint 2 carries ten times the inertia of joint 4.
+The gain matrices are derived, not typed: K_P = w^2 M_m(q) and K_D = 2 zeta w M_m(q), with M_m(q) the
+arm's joint-space inertia at the measured joints (the matrix of u_ff's M_m qddot_r term). Every mode of
+the arm then closes at the bandwidth w with damping zeta, in any posture. Diagonal gains scaled by the
+inertia at q0 (as before) left coupled joint 2-3 modes five to eight times faster than w away from q0
+(the 2-3 inertia coupling): with the 5-10 ms a Dynamixel bus loop adds between reading and commanding,
+those modes went unstable, the currents swinging between the limits (measured over the wire, and in
+the lockstep with a 5 ms encoder latency; tests/test_arm_controller.py).
 """
 
 from __future__ import annotations
@@ -15,7 +19,6 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-import pinocchio as pin
 import pydantic
 
 from companion.control.types import JointReference, JointState, ServoCommand
@@ -25,7 +28,7 @@ from companion.yamlconfig import StrictModel
 
 class ArmControllerConfig(StrictModel):
     bandwidth_radps: Annotated[float, pydantic.Field(gt=0.0)] = 25.0
-    """Closed-loop natural frequency of each joint's PD loop (rad/s)."""
+    """Closed-loop natural frequency of every mode of the arm's PD loop (rad/s)."""
     damping_ratio: Annotated[float, pydantic.Field(gt=0.0)] = 0.9
     use_feedforward: bool = True
     """False leaves only the PD feedback (for comparisons)."""
@@ -38,12 +41,8 @@ class ArmController:
         servo = model.robot.servo
         self.torque_constant_nm_per_a = servo.torque_constant_nm_per_a
         self.current_limit_a = servo.current_limit_a
-        home = model.configuration(np.zeros(3), np.eye(3), model.robot.arm.home_rad)
-        joint_inertia = np.diag(pin.crba(model.model, model.data, home))[6:].copy()
         w, zeta = self.config.bandwidth_radps, self.config.damping_ratio
-        self.kp_nm_per_rad = joint_inertia * w * w
-        self.kd_nm_s_per_rad = joint_inertia * 2.0 * zeta * w
-        self._kp, self._kd = self.kp_nm_per_rad.tolist(), self.kd_nm_s_per_rad.tolist()
+        self._w2, self._2zw = w * w, 2.0 * zeta * w
 
     def step(self, reference: JointReference, joints: JointState, platform: PlatformMotion) -> ServoCommand:
         """Goal currents for the reference, given the measured joints and platform motion."""
@@ -51,16 +50,12 @@ class ArmController:
             u_ff = self.model.joint_torques(platform, joints.q_rad, reference.qdot_radps, reference.qddot_radps2)
         else:
             u_ff = np.zeros(4)
-        # Per joint on Python floats: numpy's per-call overhead on 4-vectors exceeds the arithmetic, and
-        # this runs at the servo bus rate.
-        k_t, limit = self.torque_constant_nm_per_a, self.current_limit_a
-        current_list, saturated_list = [], []
-        for kp, kd, q_ref, q, qd_ref, qd, ff in zip(
-            self._kp, self._kd, reference.q_rad.tolist(), joints.q_rad.tolist(),
-            reference.qdot_radps.tolist(), joints.qdot_radps.tolist(), u_ff.tolist(), strict=True,
-        ):  # fmt: skip
-            i = (ff + (kp * (q_ref - q) + kd * (qd_ref - qd))) / k_t  # as u_ff + u_fb, to the last bit
-            saturated_list.append(abs(i) > limit)
-            current_list.append(min(limit, max(-limit, i)))
-        current, saturated = np.array(current_list), np.array(saturated_list)
-        return ServoCommand(current, current * self.torque_constant_nm_per_a, u_ff, saturated)
+        # The feedback as a joint acceleration, then through the inertia: u_fb = M_m(q) (w^2 e + 2 zeta w edot).
+        feedback_radps2 = self._w2 * (reference.q_rad - joints.q_rad) + self._2zw * (
+            reference.qdot_radps - joints.qdot_radps
+        )
+        u_fb = self.model.arm_mass_matrix(joints.q_rad) @ feedback_radps2
+        wanted_a = (u_ff + u_fb) / self.torque_constant_nm_per_a
+        limit = self.current_limit_a
+        current = np.clip(wanted_a, -limit, limit)
+        return ServoCommand(current, current * self.torque_constant_nm_per_a, u_ff, np.abs(wanted_a) > limit)

@@ -90,6 +90,7 @@ class RobotModel:
         self._v_buf = np.zeros(self.model.nv)
         self._a_buf = np.zeros(self.model.nv)
         self._platform_in_buffers: PlatformMotion | None = None
+        self._mass_q_buf = pin.neutral(self.model)  # the platform at the origin, level: M_m needs joints only
 
     @staticmethod
     def _build(robot: RobotDescription) -> pin.Model:
@@ -228,6 +229,14 @@ class RobotModel:
         v[6:] = qdot_radps
         a[6:] = qddot_radps2
         return pin.rnea(self.model, self.data, config, v, a)
+
+    def arm_mass_matrix(self, q_rad: np.ndarray) -> np.ndarray:
+        """M_m(q) of E40: the joint-space inertia of the arm (4x4, kg m^2), the joints' block of the
+        floating-base mass matrix. It depends on the joint angles alone (the platform's pose only turns it)."""
+        config = self._mass_q_buf
+        config[7:] = q_rad
+        M = pin.crba(self.model, self.data, config)[6:, 6:]
+        return np.triu(M) + np.triu(M, 1).T  # some Pinocchio versions fill the upper triangle only
 
     def joint_torques(
         self, platform: PlatformMotion, q_rad: np.ndarray, qdot_radps: np.ndarray, qddot_radps2: np.ndarray
