@@ -1,5 +1,6 @@
 """The arm controller (E39-E42): its feedback through the arm's inertia, checked against MuJoCo's mass
-matrix, and its hold in closed loop with the latency a servo bus adds, in postures away from q0."""
+matrix; its hold in closed loop with the latency a servo bus adds, in postures away from q0; and the
+control core's deploy from the limp power-up posture to q0 before a take-off."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from companion.control.arm_controller import ArmController, ArmControllerConfig
+from companion.control.core import ARM_OVERRIDE_RATE_RADPS, ControlCore, ControlCoreConfig
 from companion.control.types import JointReference, JointState
 from companion.model.rigid_body import PlatformMotion, RobotModel
 from companion.robot.description import load_robot_description
@@ -83,3 +85,26 @@ def test_the_arm_settles_with_a_bus_loops_latency(
     np.testing.assert_allclose(q.mean(axis=0), np.radians(step_deg), atol=0.02)
     assert np.ptp(q, axis=0).max() < 0.01
     assert np.abs(current).max() < 0.5 * ROBOT.servo.current_limit_a
+
+
+def test_before_take_off_the_arm_deploys_from_where_it_hangs_to_q0() -> None:
+    """`deploy_arm`: the references ramp at the override rate from the posture first measured to q0, and
+    it reports done only once the measured joints are there; without it the arm holds where found."""
+    model = RobotModel(ROBOT)
+    core = ControlCore(model, ControlCoreConfig(planner="clik"))
+    platform = PlatformMotion.at_rest(np.array([0.0, 0.0, 0.34]))
+    limp = np.radians(LIMP_DEG)
+    held, _ = core.arm_command(0.0, JointState(limp, np.zeros(4)), platform)
+    np.testing.assert_array_equal(held.q_rad, limp)
+    assert not core.deploy_arm(0.5)
+    travel = float(np.abs(ROBOT.arm.home_rad - limp).max())
+    for t_s in (0.6, 0.5 + 0.5 * travel / ARM_OVERRIDE_RATE_RADPS):
+        reference, _ = core.arm_command(t_s, JointState(limp, np.zeros(4)), platform)
+        step = np.clip(
+            ROBOT.arm.home_rad - limp, -ARM_OVERRIDE_RATE_RADPS * (t_s - 0.5), ARM_OVERRIDE_RATE_RADPS * (t_s - 0.5)
+        )
+        np.testing.assert_allclose(reference.q_rad, limp + step, atol=1e-12)
+    assert not core.deploy_arm(3.0)  # the references are home, the joints (measured) not yet
+    arrived, _ = core.arm_command(3.0 + travel, JointState(ROBOT.arm.home_rad + 0.01, np.zeros(4)), platform)
+    np.testing.assert_allclose(arrived.q_rad, ROBOT.arm.home_rad)
+    assert core.deploy_arm(3.1)

@@ -123,6 +123,10 @@ ARM_OVERRIDE_RATE_RADPS = 0.5
 saturates and never swings the platform."""
 
 
+DEPLOYED_TOLERANCE_RAD = 0.05
+"""`deploy_arm` is done when every joint is this close to q0 (3 degrees)."""
+
+
 @dataclass(frozen=True)
 class JointRamp:
     """Joint references moving each joint linearly from `from_rad` to `to_rad` at the override rate."""
@@ -194,6 +198,8 @@ class ControlCore:
         self.reanchors = 0
         self.target_bias_m = np.zeros(3)
         self._parked_rad: np.ndarray | None = None
+        self._deploy: JointRamp | None = None
+        self._measured_joints_rad: np.ndarray | None = None
         self._arm_override: JointRamp | None = None
         self._total_mass_kg = model.robot.total_mass_kg
 
@@ -381,17 +387,29 @@ class ControlCore:
         self, t_s: float, joints: JointState, platform: PlatformMotion
     ) -> tuple[JointReference, ServoCommand]:
         """Servo currents for the joint references; before the first plan (on the ground, before a
-        mission's first flying step) the arm holds where it was first measured."""
+        mission's first flying step) the arm holds where it was first measured, or deploys to q0
+        (`deploy_arm`)."""
+        self._measured_joints_rad = joints.q_rad
         override = self._arm_override
         if override is not None:
             reference = override.at(t_s)
         elif self._references is None:
             if self._parked_rad is None:
                 self._parked_rad = joints.q_rad.copy()
-            reference = JointReference.hold(self._parked_rad)
+            reference = self._deploy.at(t_s) if self._deploy is not None else JointReference.hold(self._parked_rad)
         else:
             reference = self.references(t_s)[1]
         return reference, self.arm.step(reference, joints, platform)
+
+    def deploy_arm(self, t_s: float) -> bool:
+        """On the ground, before take-off: drive the arm from where it was found (after power-up it hangs
+        limp, joint 3 on its stop) to q0, the posture the planners and a mission's start frame assume, at
+        `ARM_OVERRIDE_RATE_RADPS`. Call it until it returns True: the joints are within
+        `DEPLOYED_TOLERANCE_RAD` of q0. Does nothing once planning has begun or before the first arm command."""
+        if self._references is None and self._deploy is None and self._parked_rad is not None:
+            self._deploy = JointRamp(t_s, self._parked_rad, self.model.robot.arm.home_rad)
+        q = self._measured_joints_rad
+        return q is not None and float(np.abs(q - self.model.robot.arm.home_rad).max()) <= DEPLOYED_TOLERANCE_RAD
 
     def override_arm(self, t_s: float, from_rad: np.ndarray, to_rad: np.ndarray) -> None:
         """Drive the joints from `from_rad` to `to_rad` at `ARM_OVERRIDE_RATE_RADPS`, whatever the planner

@@ -209,6 +209,10 @@ class MissionRunner:
 
     def _takeoff(self, step: TakeoffStep, obs: MissionInputs, out: MissionOutputs) -> bool:
         if not obs.armed:
+            # The arm to q0 first: powered up it hangs where gravity left it, and the take-off, the
+            # planners and the mission's start frame assume q0 (a no-op when it is there already).
+            if obs.landed and not self.core.deploy_arm(obs.t_s):
+                return False
             self._request(obs.t_s, out, FcRequest.ARM)
             return False
         altitude = self.home_m[2] + step.takeoff.altitude_m

@@ -43,7 +43,7 @@ from companion.flightlog.cli import LOG_FILENAME
 from companion.flightlog.schemas import RunInfo
 from companion.mission.planner_limits import nmpc_for_mission
 from companion.mission.runner import FcRequest, MissionInputs, MissionRunner, RunnerState
-from companion.mission.schema import Mission
+from companion.mission.schema import Mission, TakeoffStep
 from companion.model.rigid_body import RobotModel
 from companion.robot.description import load_robot_description
 from companion.runtime.config import RuntimeConfig
@@ -267,7 +267,10 @@ class CompanionRuntime:
         self.state.on_servos(self.now(), states)
         self._on_pose(first)
         if self.mission is not None:
-            start_ee = self.model.ee_position(self.state.independent().xi)
+            xi = self.state.independent().xi
+            if isinstance(self.mission.steps[0], TakeoffStep):  # which brings the arm to q0 before arming
+                xi = np.r_[xi[:6], self.model.robot.arm.home_rad]
+            start_ee = self.model.ee_position(xi)
             self.runner = MissionRunner(self.mission, self.core, start_ee, self.state.platform_position())
 
     async def _close_servos(self) -> None:
