@@ -73,8 +73,8 @@ def _hold_scenario(start_deg: tuple[float, ...], step_deg: tuple[float, ...], la
 def test_the_arm_settles_with_a_bus_loops_latency(
     start_deg: tuple[float, ...], step_deg: tuple[float, ...], tmp_path: Path
 ) -> None:
-    """10 ms between the joints' measurement and the current command (a 200 Hz Dynamixel loop has 5-10
-    ms): the arm settles on its new reference, currents well inside the limit. With the diagonal gains
+    """10 ms between the joints' measurement and the current command (a 200 Hz Dynamixel loop's period
+    alone is 5 ms): the arm settles on its new reference, currents well inside the limit. With the diagonal gains
     of q0 the limp posture limit-cycled at 5 ms (joints swinging 0.2-0.5 rad, currents at +-3.2 A) and
     q0 at 10 ms."""
     recording = run_scenario(_hold_scenario(start_deg, step_deg, 0.010), 0, tmp_path, figures=False).result.recording

@@ -9,9 +9,9 @@ The gain matrices are derived, not typed: K_P = w^2 M_m(q) and K_D = 2 zeta w M_
 arm's joint-space inertia at the measured joints (the matrix of u_ff's M_m qddot_r term). Every mode of
 the arm then closes at the bandwidth w with damping zeta, in any posture. Diagonal gains scaled by the
 inertia at q0 (as before) left coupled joint 2-3 modes five to eight times faster than w away from q0
-(the 2-3 inertia coupling): with the 5-10 ms a Dynamixel bus loop adds between reading and commanding,
-those modes went unstable, the currents swinging between the limits (measured over the wire, and in
-the lockstep with a 5 ms encoder latency; tests/test_arm_controller.py).
+(the 2-3 inertia coupling): with the delay a Dynamixel bus loop adds between reading and commanding
+(5 ms of it the 200 Hz period), those modes went unstable, the currents swinging between the limits
+(measured over the wire, and in the lockstep with a 5 ms encoder latency; tests/test_arm_controller.py).
 """
 
 from __future__ import annotations
