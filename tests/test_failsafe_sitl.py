@@ -982,13 +982,6 @@ def test_sigkill(fleet: Fleet) -> None:
     assert d.size > 100 and np.min(d) > rotor_radius_m, float(np.min(d))  # no rotor reaches the wall
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="intermittent, measured with the vision bridge: the ducts close in by 1.1-1.8 cm 0.3-0.7 s after "
-    "the kill, to 0.208-0.212 m in 3 of 4 runs (the fourth started at 0.240 m): the arm goes limp (the servos' "
-    "bus watchdog, 0.25 s) while the autopilot still flies the last setpoint with its contact feed-forward; "
-    "without the feed-forward they only move away (docs/design.md decision 20)",
-)
 def test_sigkill_keeps_d_safe(fleet: Fleet) -> None:
     """The matrix's promise for a dead companion: duct-wall distance >= d_safe under the autopilot alone."""
     r = fleet.result("sigkill")

@@ -7,9 +7,12 @@ from __future__ import annotations
 from companion.control.nmpc.config import NmpcConfig
 from companion.mission.schema import Mission
 
-PLANNER_WALL_MARGIN_M = 0.01
-"""The planner's duct-wall bound keeps this margin over E33's 0.215 m for the platform's own tracking
-error near the wall (measured: 2 mm inside the bound without it, S2-contact)."""
+PLANNER_WALL_MARGIN_M = 0.02
+"""The planner's duct-wall bound keeps this margin over E33's 0.215 m for what the platform does near the
+wall that the planner does not command: its own tracking error (2 mm inside the bound without a margin,
+S2-contact) and, with a dead companion, the last setpoint flown until the autopilot's offboard-loss hold
+while the arm goes limp (1.2-1.4 cm towards the wall in SITL; at 1 cm of margin the ducts reached
+0.208-0.212 m, at 2 cm 0.220-0.221 m; docs/design.md decision 20)."""
 SAFETY_DUCT_WALL_DISTANCE_M = 0.215
 """d_safe of model-spec E33."""
 
