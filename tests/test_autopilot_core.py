@@ -125,8 +125,7 @@ def _fly(estimator: Estimator, delay_s: float, use_capture_time: bool) -> float:
             arrival, capture = pending.pop(0)
             position = radius * np.array([math.cos(omega * capture), math.sin(omega * capture), 1.0])
             stamp = capture if use_capture_time else arrival
-            estimator.fuse_position(stamp, position)
-            estimator.fuse_attitude(stamp, np.array([1.0, 0.0, 0.0, 0.0]))  # level, heading north
+            estimator.fuse_pose(stamp, position, np.array([1.0, 0.0, 0.0, 0.0]))  # vision: level, heading north
         if t > 5.0:
             truth = radius * np.array([math.cos(omega * t), math.sin(omega * t), 1.0])
             worst = max(worst, float(np.linalg.norm(estimator.position - truth)))

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from companion.geometry import quat_to_rpy, rpy_to_quat
 from sitl.autopilot import estimator as estimator_module
 from sitl.autopilot.estimator import (
+    GNSS_POSITION_POLE_RADPS,
     GRAVITY_TILT_GAIN_PER_S,
     MAX_FIX_INTERVAL_S,
     MIN_FIX_INTERVAL_S,
@@ -32,8 +33,9 @@ GRAVITY_REACTION = np.array([0.0, 0.0, G])
 """Specific force of a body at rest (platform frame, level)."""
 
 
-def _continuous_gains(interval_s: float) -> tuple[float, float, float]:
-    """The former law: the continuous triple-pole observer's gains times the fix interval."""
+def _continuous_gains(interval_s: float, _pole_radps: float = 0.0) -> tuple[float, float, float]:
+    """The former law: the continuous triple-pole observer's gains times the fix interval, at the former
+    pole for every source (the vision's; the pole asked for is ignored)."""
     w = POSITION_POLE_RADPS
     return 3 * w * interval_s, 3 * w * w * interval_s, w**3 * interval_s
 
@@ -107,11 +109,11 @@ def test_estimator_follows_the_designed_error_map_through_the_fix_delay(fix_ever
     est.velocity = np.array([-0.2, 0.0, 0.1])
     est.accel_bias_world = np.array([-0.1, 0.0, 0.0])
     interval = fix_every / imu_hz
-    gains = position_correction_gains(interval)
+    gains = position_correction_gains(interval, GNSS_POSITION_POLE_RADPS)
     # Per axis (x, z): (position, velocity, acceleration) error at the last fused capture time, after it.
     errors = {0: np.array([0.3, -0.2, 0.1]), 2: np.array([-0.2, 0.1, true_bias_z])}
     fused_capture = 0.0
-    for k in range(1, 601):
+    for k in range(1, 3001):  # 15 s: the GNSS pole (1 rad/s) settles in about ten
         t = k / imu_hz
         est.predict(t, np.zeros(3), GRAVITY_REACTION + np.array([0.0, 0.0, true_bias_z]))
         capture_tick = k - delay_ticks
@@ -183,7 +185,7 @@ def _theoretical_rms(interval_s: float, latency_s: float, sigma_m: float, imu_hz
     """3D RMS position and velocity error of the linear design driven by the fix noise alone: the
     steady-state covariance after a fix (discrete Lyapunov equation, by iteration), carried over the
     latency and averaged over the IMU samples of one interval."""
-    gains = position_correction_gains(interval_s)
+    gains = position_correction_gains(interval_s, GNSS_POSITION_POLE_RADPS)
     after_fix = _correction(gains) @ _transition(interval_s)
     noise = sigma_m**2 * np.outer(gains, gains)
     cov = np.zeros((3, 3))
@@ -206,10 +208,12 @@ def test_gnss_only_hover_stays_within_the_bound_and_matches_the_theory(seed: int
     assert stats["position_max_m"] < HOVER_POSITION_MAX_M
     assert stats["velocity_rms_mps"] < HOVER_VELOCITY_RMS_MPS
     assert stats["tilt_max_rad"] < HOVER_TILT_RAD
-    # The noise the design predicts (0.127 m, 0.454 m/s), within the spread of one 28 s run.
+    # The noise the design predicts from the fixes' noise (0.043 m, 0.037 m/s at the GNSS pole; 0.127 m,
+    # 0.454 m/s at the vision's), within the spread of one 28 s run. The velocity has the IMU's noise on
+    # top, which this theory leaves out (measured 0.046 and 0.047 m/s for seeds 0 and 1).
     position_rms, velocity_rms = _theoretical_rms(0.1, 0.1, 0.05, 250.0)
     assert stats["position_rms_m"] == pytest.approx(position_rms, rel=0.2)
-    assert stats["velocity_rms_mps"] == pytest.approx(velocity_rms, rel=0.2)
+    assert velocity_rms * 0.8 <= stats["velocity_rms_mps"] <= velocity_rms * 1.5
 
 
 def test_gnss_only_hover_with_the_former_gains_breaks_the_bound(monkeypatch: pytest.MonkeyPatch) -> None:

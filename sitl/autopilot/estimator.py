@@ -7,7 +7,8 @@ that time, as EKF2 fuses on its delayed horizon. The correction belongs to the c
 carried forward through the buffered history to the present (a velocity correction has moved the
 position since, a bias correction both), so the delay drops out of the error dynamics. The position
 gains place the poles of the discrete third-order observer (position, velocity, accelerometer bias) at
-the fix interval, stable at any aiding rate (see `position_correction_gains`); vision attitude corrects
+the fix interval, stable at any aiding rate (see `position_correction_gains`), at 5 rad/s for vision and
+1 rad/s for the hundred-times noisier GNSS (`GNSS_POSITION_POLE_RADPS`); vision attitude corrects
 the attitude and gyro bias with gains per second of fix interval. Without any attitude aiding, the
 accelerometer's gravity direction keeps roll and pitch (a Mahony-style correction, valid near hover).
 """
@@ -39,6 +40,10 @@ HISTORY_S = 0.3
 # Position observer pole (rad/s): fast enough to follow the mocap's 120 Hz fixes, slow enough that the
 # IMU, not the fix, carries the motion between them.
 POSITION_POLE_RADPS = 5.0
+# GNSS fixes (5 cm noise at 10 Hz, against vision's 0.5 mm at 120 Hz) get a slower observer, as EKF2
+# weights a fix by its noise: at the vision's pole the hold on GNSS chased each fix (the reboot row's hold
+# swung 0.22 m; 0.08 m at 1.5 rad/s, 0.07 m at 1.0 rad/s, one SITL flight each).
+GNSS_POSITION_POLE_RADPS = 1.0
 # Fix intervals the position gains are designed for (s). Below: fixes faster than 1 kHz are treated as
 # 1 kHz (small gains, still stable). Above: a gap longer than the aiding timeout is an outage, not a
 # sampling period; the first fix after it is corrected as at 2 Hz (nearly dead-beat), a vision fix resets
@@ -200,7 +205,7 @@ class Estimator:
         if past is None:
             self.rejected_stale_fixes += 1
             return False
-        self._correct_position(capture_time_s, past[0], position_m, mask)
+        self._correct_position(capture_time_s, past[0], position_m, mask, pole_radps=GNSS_POSITION_POLE_RADPS)
         return True
 
     def fuse_attitude(self, capture_time_s: float, quaternion_wxyz: np.ndarray, use_yaw: bool = True) -> bool:
@@ -244,6 +249,7 @@ class Estimator:
         position_m: np.ndarray,
         mask: FixMask,
         reset_after_outage: bool = False,
+        pole_radps: float = POSITION_POLE_RADPS,
     ) -> None:
         gap = capture_time_s - self._last_position_fix_s
         interval = min(max(gap, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
@@ -264,7 +270,7 @@ class Estimator:
             self.position_resets += 1
             self.last_position_reset_m = dp.copy()
         else:
-            k_p, k_v, k_b = position_correction_gains(interval)
+            k_p, k_v, k_b = position_correction_gains(interval, pole_radps)
             dp, dv, da = k_p * error, k_v * error, k_b * error
         self.accel_bias_world = self.accel_bias_world - da
 
