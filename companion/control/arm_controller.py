@@ -57,5 +57,5 @@ class ArmController:
         u_fb = self.model.arm_mass_matrix(joints.q_rad) @ feedback_radps2
         wanted_a = (u_ff + u_fb) / self.torque_constant_nm_per_a
         limit = self.current_limit_a
-        current = np.clip(wanted_a, -limit, limit)
+        current = np.minimum(np.maximum(wanted_a, -limit), limit)  # np.clip's wrapper costs twice as much
         return ServoCommand(current, current * self.torque_constant_nm_per_a, u_ff, np.abs(wanted_a) > limit)

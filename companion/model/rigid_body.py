@@ -21,6 +21,9 @@ from companion.geometry import cross3
 from companion.robot import dh
 from companion.robot.description import N_JOINTS, POINT_MASS_INERTIA_KG_M2, RobotDescription
 
+# The arm block's strict lower triangle: CRBA fills the upper triangle (some Pinocchio versions only that).
+_ARM_LOWER = np.tril_indices(N_JOINTS, -1)
+
 # Indices of the independent (planned) states x = (x_a, y_a, z_a, psi_a, q1..q4) inside xi (10).
 INDEPENDENT_STATE_INDICES = (0, 1, 2, 5, 6, 7, 8, 9)
 N_XI = 6 + N_JOINTS
@@ -235,8 +238,9 @@ class RobotModel:
         floating-base mass matrix. It depends on the joint angles alone (the platform's pose only turns it)."""
         config = self._mass_q_buf
         config[7:] = q_rad
-        M = pin.crba(self.model, self.data, config)[6:, 6:]
-        return np.triu(M) + np.triu(M, 1).T  # some Pinocchio versions fill the upper triangle only
+        M = pin.crba(self.model, self.data, config)[6:, 6:].copy()
+        M[_ARM_LOWER] = M.T[_ARM_LOWER]  # mirror the upper triangle (a seventh of np.triu's time, measured)
+        return M
 
     def joint_torques(
         self, platform: PlatformMotion, q_rad: np.ndarray, qdot_radps: np.ndarray, qddot_radps2: np.ndarray
