@@ -28,8 +28,11 @@ Outlier rejection (`RigidBodyTracker`): out-of-order frames, missing body, "not 
 or non-unit poses, position steps larger than `max_step_m + max_speed_mps * dt`, and identity swaps (ours
 moved away and another body sits where ours was, within `swap_radius_m + swap_speed_mps * dt`; or another
 body coincides with ours). A jump that persists consistently for `reacquire_frames` frames is accepted as
-the new track (logged), so one bad reference sample cannot lock the driver out forever; a persisting swap
-is never accepted.
+the new track (logged), so one bad reference sample cannot lock the driver out forever; its poses are
+flagged `reacquired` (whose body it is, nothing says: Motive refitting the asset to other markers, 0.6 m
+aside and turned 30 deg, looks the same), and the vision forwarders withhold them from the autopilot until
+a jump back to where the track before it would be (the refit is over), or `trust_track()` (the vehicle
+disarmed). A persisting swap is never accepted.
 
 Watchdog: `latest(max_age_s)` **raises** `StaleDataError` when there is no accepted sample or the newest is
 older than `max_age_s` (capture time to now, so latency counts): a stale pose is a fault the caller must
@@ -48,7 +51,7 @@ import socket
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any
 
 import numpy as np
@@ -237,6 +240,15 @@ class RigidBodyTracker:
         self._last_server_s: float | None = None
         self._candidate: RigidBodyPose | None = None
         self._candidate_frames = 0
+        self.on_reacquired_track = False
+        """Since the last persistent jump, every accepted pose is `reacquired` (until `trust_track`, or a
+        jump back to where the track before it would be)."""
+        self._trusted: RigidBodyPose | None = None
+        """The last accepted pose not on a re-acquired track."""
+
+    def trust_track(self) -> None:
+        """Take the present track as our body's again (the vehicle is on the ground, disarmed)."""
+        self.on_reacquired_track = False
 
     def _allowed_step_m(self, a: RigidBodyPose, b: RigidBodyPose) -> float:
         return self.limits.max_step_m + self.limits.max_speed_mps * max(0.0, b.capture_time_s - a.capture_time_s)
@@ -275,10 +287,24 @@ class RigidBodyTracker:
             if step_m > self.limits.max_step_m and any(np.linalg.norm(p - last.position_m) <= radius for p in others):
                 return self._reject(RejectReason.SWAP)  # ours went away and another body took its place
             if step_m > self._allowed_step_m(last, pose):
+                if self._resumes_trusted_track(pose):
+                    log.warning("NatNet body %d: back on the track before the jump", self.body_id)
+                    self.on_reacquired_track = False
+                    return self._accept(pose)
                 return self._jump(pose)
         if any(np.linalg.norm(p - pose.position_m) <= self.limits.swap_radius_m for p in others):
             return self._reject(RejectReason.SWAP)
         return self._accept(pose)
+
+    def _resumes_trusted_track(self, pose: RigidBodyPose) -> bool:
+        """On a re-acquired track, a jump to where our body was before it (within the radius a swap is
+        judged by, grown since): the swap or refit is over."""
+        trusted = self._trusted
+        if not self.on_reacquired_track or trusted is None:
+            return False
+        since_s = max(0.0, pose.capture_time_s - trusted.capture_time_s)
+        radius = self.limits.swap_radius_m + self.limits.swap_speed_mps * since_s
+        return float(np.linalg.norm(pose.position_m - trusted.position_m)) <= radius
 
     def _jump(self, pose: RigidBodyPose) -> RigidBodyPose | RejectReason:
         c = self._candidate
@@ -287,8 +313,10 @@ class RigidBodyTracker:
         self._candidate = pose
         if self._candidate_frames >= self.limits.reacquire_frames:
             self.reacquisitions += 1
+            self.on_reacquired_track = True
             log.warning(
-                "NatNet body %d: jump persisted %d frames, accepted as the new track",
+                "NatNet body %d: jump persisted %d frames, accepted as the new track (flagged re-acquired: not "
+                "forwarded as vision)",
                 self.body_id,
                 self._candidate_frames,
             )
@@ -296,6 +324,10 @@ class RigidBodyTracker:
         return self._reject(RejectReason.JUMP)
 
     def _accept(self, pose: RigidBodyPose) -> RigidBodyPose:
+        if self.on_reacquired_track:
+            pose = replace(pose, reacquired=True)
+        else:
+            self._trusted = pose
         self.last = pose
         self._candidate = None
         self._candidate_frames = 0
@@ -475,6 +507,15 @@ class NatNetClient:
 
     def peek(self) -> RigidBodyPose | None:
         return self._latest
+
+    @property
+    def on_reacquired_track(self) -> bool:
+        """Accepted poses are `reacquired` (a jump persisted since `trust_track`)."""
+        return self._tracker.on_reacquired_track
+
+    def trust_track(self) -> None:
+        """Take the present track as our body's again: call it with the vehicle on the ground, disarmed."""
+        self._tracker.trust_track()
 
     def latest(self, max_age_s: float | None = None) -> RigidBodyPose:
         """The newest accepted sample; raises `StaleDataError` if none or older than `max_age_s`

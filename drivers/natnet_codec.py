@@ -915,6 +915,10 @@ class RigidBodyPose:
     """Unit quaternion rotating body vectors into the project world frame."""
     tracking_valid: bool
     mean_error_m: float
+    reacquired: bool = False
+    """On a track the client took up after a jump persisted (`RigidBodyTracker`): continuous since, but not
+    with the track before it, so nothing says whose body it is (a refit or another asset under our label
+    looks the same). Never forwarded to the autopilot as vision while it flies."""
 
 
 def pose_from_motive(

@@ -119,6 +119,7 @@ FLIGHTS: dict[str, Flight] = {  # in the order of the tests below, which wait fo
         "failsafe-contact", "fs-mocap-dropout", failsafe={"mocap_stale_frames": 12}, gcs_params={"EKF2_GPS_CTRL": 0}
     ),
     "pose_jump": Flight("failsafe-hover", "fs-rigid-body-swap"),
+    "pose_jump_in_contact": Flight("failsafe-contact", "fs-rigid-body-swap-contact"),
     "body_swap": Flight("failsafe-hover", "fs-body-swap"),
     "fc_heartbeat_lost": Flight("failsafe-hover", "fs-autopilot-reboot", send=STOP_AFTER_HANDOVER),
     "offboard_rejected": Flight("failsafe-hover", gcs_params={"COM_OF_LOSS_T": 0.0}),
@@ -724,6 +725,22 @@ def test_pose_jump(fleet: Fleet) -> None:
     # The vehicle holds and lands where it was, on the autopilot's own estimate: it does not follow the
     # swapped pose (0.6 m to the side) it was fed for 0.5 s. The log's pose after the swap ended is true.
     assert_lands_where_it_was(r, t)
+
+
+def test_pose_jump_in_contact(fleet: Fleet) -> None:
+    """The same refit mid-contact (found by the soak). The driver takes the refit up as the new track after
+    12 frames; were it forwarded as vision, the autopilot would fly the vehicle 0.6 m aside and turn it 30
+    deg beside the wall (measured: ducts at 0.18 m). Flagged re-acquired, it is withheld, and the true pose
+    is taken up again the moment the refit ends."""
+    r = fleet.result("pose_jump_in_contact")
+    assert_failsafe_exit(r)
+    t, state = assert_fired(r, "pose_jump", r.contact_fault_s())
+    assert_in_contact_at(r, t)
+    assert state == "BACK_AWAY"
+    assert_setpoints_stop(r, t)
+    assert r.event_time("not forwarded to the autopilot as vision", t) is not None, r.describe()
+    assert_lands_where_it_was(r, t)
+    assert_no_wall_strike(r)
 
 
 def test_body_swap(fleet: Fleet) -> None:

@@ -551,6 +551,34 @@ def test_tracker_accepts_a_persistent_jump_as_the_new_track() -> None:
     assert tracker.reacquisitions == 1
 
 
+def test_a_reacquired_track_is_flagged_until_the_body_is_back_where_it_was() -> None:
+    """A refit 0.6 m aside for 0.5 s: taken up after 3 frames, its poses flagged (the forwarders withhold
+    them from the autopilot); when it ends, the pose near where the body was is taken at once, unflagged."""
+    tracker = RigidBodyTracker(1, TrackerLimits(reacquire_frames=3))
+    assert not feed(tracker, 0.0, (1, (0.0, 0.0, 1.0), True)).reacquired  # type: ignore[union-attr]
+    refit = [feed(tracker, 0.01 * k, (1, (0.0, 0.6, 1.0), True)) for k in range(1, 51)]
+    assert refit[:2] == [RejectReason.JUMP, RejectReason.JUMP]
+    assert all(isinstance(p, RigidBodyPose) and p.reacquired for p in refit[2:])
+    assert tracker.on_reacquired_track
+    back = feed(tracker, 0.51, (1, (0.02, 0.0, 1.0), True))  # held still by the autopilot meanwhile
+    assert isinstance(back, RigidBodyPose) and not back.reacquired and not tracker.on_reacquired_track
+    assert tracker.reacquisitions == 1 and tracker.rejected[RejectReason.JUMP] == 2
+
+
+def test_a_reacquired_track_far_from_the_old_one_stays_flagged_until_trusted() -> None:
+    tracker = RigidBodyTracker(1, TrackerLimits(reacquire_frames=3))
+    feed(tracker, 0.0, (1, (0.0, 0.0, 1.0), True))
+    for k in range(1, 4):
+        feed(tracker, 0.01 * k, (1, (1.0, 0.0, 1.0), True))
+    # A second jump, not back to the old track (2 m from it after 0.1 s): a candidate like any jump.
+    assert feed(tracker, 0.1, (1, (2.0, 0.0, 1.0), True)) is RejectReason.JUMP
+    pose = feed(tracker, 0.11, (1, (1.0, 0.0, 1.0), True))
+    assert isinstance(pose, RigidBodyPose) and pose.reacquired
+    tracker.trust_track()  # disarmed on the ground: the present track is ours
+    pose = feed(tracker, 0.12, (1, (1.0, 0.0, 1.0), True))
+    assert isinstance(pose, RigidBodyPose) and not pose.reacquired
+
+
 def test_a_swap_stays_a_swap_while_the_robot_drifts_from_its_last_accepted_pose() -> None:
     """Measured in SITL (test_body_swap): during a 0.5 s swap the robot moved more than swap_radius_m from
     its last accepted pose; the label stuck on the other body then passed as a persistent jump and was

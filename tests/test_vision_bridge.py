@@ -66,6 +66,8 @@ class Autopilot(asyncio.DatagramProtocol):
         self.mav.robust_parsing = True
         self.received: list[tuple[float, Any]] = []
         self.transport: asyncio.DatagramTransport | None = None
+        self.base_mode = 0
+        """HEARTBEAT base_mode (MAV_MODE_FLAG_SAFETY_ARMED set: armed)."""
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -85,7 +87,10 @@ class Autopilot(asyncio.DatagramProtocol):
     async def beat(self) -> None:
         m = mavlink2
         while True:
-            self.send(self.mav.heartbeat_encode(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, m.MAV_STATE_STANDBY))
+            beat = self.mav.heartbeat_encode(
+                m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, self.base_mode, 0, m.MAV_STATE_STANDBY
+            )
+            self.send(beat)
             await asyncio.sleep(0.2)
 
     def of_type(self, kind: str, since_s: float = -1.0) -> list[Any]:
@@ -183,6 +188,32 @@ async def test_a_rejected_jump_is_not_forwarded() -> None:
         assert forwarded_after > 20
     norths = np.array([m.x for m in autopilot.of_type("ODOMETRY")])
     assert np.allclose(norths, HOME_M[0], atol=1e-5), "a jumped pose reached the autopilot"
+
+
+@pytest.mark.asyncio
+async def test_a_refit_taken_up_as_the_new_track_is_withheld_while_armed() -> None:
+    """Motive fits the asset 1 m away for half a second: the client takes it up after 12 frames, flagged
+    re-acquired; the bridge sends none of it while the autopilot is armed, and forwards again once the
+    body is back. Disarmed, a re-acquired track is trusted (the operator's setup is the reference)."""
+    async with world() as (server, scene, autopilot):
+        autopilot.base_mode = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        bridge = VisionBridge(links_config(server.command_port, autopilot.bridge_port))
+        async with running(bridge):
+            await until(lambda: len(autopilot.of_type("ODOMETRY")) >= 5, "first ODOMETRY")
+            start = scene.captures + 3
+            scene.jumped = set(range(start, start + 50))
+            await until(lambda: scene.captures > start + 70, "frames after the refit")
+            await until(lambda: bridge.natnet is not None and bridge.natnet.stats().reacquisitions == 1, "taken up")
+            withheld, forwarded = bridge.stats.withheld, bridge.stats.forwarded
+            await until(lambda: bridge.stats.forwarded > forwarded + 10, "forwarding again after the refit")
+            norths = np.array([m.x for m in autopilot.of_type("ODOMETRY")])
+            # Disarmed: a refit that lasts is taken up and, the track trusted, forwarded.
+            autopilot.base_mode = 0
+            scene.jumped = set(range(scene.captures + 3, scene.captures + 10_000))
+            await until(lambda: any(abs(m.x - HOME_M[0] - JUMP_M[0]) < 1e-5 for m in autopilot.of_type("ODOMETRY")),
+                        "the refit forwarded once disarmed")  # fmt: skip
+    assert withheld >= 30  # 50 refit frames less the 12 rejected as a jump (a few may not have arrived)
+    assert np.allclose(norths, HOME_M[0], atol=1e-5), "a re-acquired pose reached the armed autopilot"
 
 
 @pytest.mark.asyncio

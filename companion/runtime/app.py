@@ -201,6 +201,7 @@ class CompanionRuntime:
         self.force: AtiNetCanSensor | None = None
         self._streaming = False
         self._bridge_forwards_vision = config.links.vision_bridge.enabled
+        self._vision_withheld = False
         self._last_mode = "UNKNOWN"
         self._offboard_taken = False
         """OFFBOARD was left without the companion asking: never ask for it again in this run."""
@@ -292,7 +293,10 @@ class CompanionRuntime:
         vision bridge forwards it (links.vision_bridge: then the autopilot keeps it when we die)."""
         self.state.on_pose(pose)
         self.recorder.pose(pose.capture_time_s - self.t0, pose)
-        if self.link is not None and pose.tracking_valid and not self._bridge_forwards_vision:
+        if pose.reacquired and not self._vision_withheld:
+            self._vision_withheld = True  # the autopilot holds on its own estimate (the POSE_JUMP row)
+            self._event("mocap track re-acquired after a jump: not forwarded to the autopilot as vision")
+        if self.link is not None and pose.tracking_valid and not pose.reacquired and not self._bridge_forwards_vision:
             sent = self.link.send_vision(pose.capture_time_s, pose.position_m, pose.quaternion_wxyz)
             if sent:
                 self.report.vision_latency_ms.append(1e3 * (self.clock() - pose.capture_time_s))

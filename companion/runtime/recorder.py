@@ -79,8 +79,8 @@ class RuntimeRecorder:
         return self._writer is not None
 
     def pose(self, t_s: float, pose: RigidBodyPose) -> None:
-        if self._writer is None or not pose.tracking_valid:
-            return
+        if self._writer is None or not pose.tracking_valid or pose.reacquired:
+            return  # a re-acquired track may be another body's: not a measurement of ours (flight metrics)
         self._writer.write_mocap_pose(t_s, pose.position_m, pose.quaternion_wxyz)
         if self._tf.due(t_s):
             self._writer.write_robot_pose(t_s, pose.position_m, pose.quaternion_wxyz, self._joints_rad)

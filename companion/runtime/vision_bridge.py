@@ -6,9 +6,10 @@ then runs on GNSS and IMU alone (a ~0.1 m sway, inside d_safe of the wall). This
 else (no control, no solver, no servos), so it outlives a companion crash and systemd restarts it at once.
 
 It reads the companion's configuration file: `links.natnet` (the same `NatNetClient`, so the same outlier
-rejection: jumps, body swaps, untracked or invalid frames are never forwarded) and `links.vision_bridge.
-mavlink`, its own `FlightControllerLink` (component 197, VISUAL_INERTIAL_ODOMETRY; its own channel to the
-autopilot; HEARTBEAT and TIMESYNC as the companion's link). Each accepted, tracked sample goes out at once
+rejection: jumps, body swaps, untracked or invalid frames are never forwarded, nor a track re-acquired
+after a jump until the autopilot reports itself disarmed) and `links.vision_bridge.mavlink`, its own
+`FlightControllerLink` (component 197, VISUAL_INERTIAL_ODOMETRY; its own channel to the autopilot;
+HEARTBEAT and TIMESYNC as the companion's link). Each accepted, tracked sample goes out at once
 as ODOMETRY (`send_vision`: the same message, frame and capture stamp the companion would send).
 
 systemd (companion-vision.service): READY once both links are up and the autopilot has been heard;
@@ -56,6 +57,8 @@ class BridgeStats:
     """Not sent: no autopilot to send to yet, or the transport refused it."""
     invalid: int = 0
     """Refused by the link's own bounds (a pose far outside any flight)."""
+    withheld: int = 0
+    """On a track re-acquired after a jump (`RigidBodyPose.reacquired`): not sent until the vehicle is disarmed."""
 
 
 class _StopRequestedError(Exception):
@@ -138,6 +141,12 @@ class VisionBridge:
         if not pose.tracking_valid:
             self.stats.untracked += 1
             return
+        if pose.reacquired:
+            # The autopilot holds on the last pose it fused and its IMU (the POSE_JUMP row) rather than
+            # fly to a pose that may be another body's: 0.6 m aside and 30 deg turned took the ducts to
+            # 0.16 m from the wall when forwarded (soak, contact mission).
+            self.stats.withheld += 1
+            return
         assert self.link is not None  # the listener is added after the link is up
         try:
             sent = self.link.send_vision(pose.capture_time_s, pose.position_m, pose.quaternion_wxyz)
@@ -151,10 +160,15 @@ class VisionBridge:
             self.stats.unsent += 1
 
     async def _health_loop(self) -> None:
-        """Feeds the watchdog; says when the mocap falls silent and when it is back (once each)."""
-        assert self.natnet is not None
+        """Feeds the watchdog; says when the mocap falls silent and when it is back (once each); trusts a
+        re-acquired track again once the autopilot reports itself disarmed."""
+        assert self.natnet is not None and self.link is not None
         max_age_s = self.links.natnet.max_frame_age_s
         while True:
+            status = self.link.latest().status
+            if self.natnet.on_reacquired_track and status is not None and not status.armed:
+                self.natnet.trust_track()
+                log.warning("vision bridge: the autopilot is disarmed: forwarding the re-acquired mocap track")
             newest = self.natnet.peek()
             silent = newest is None or self.clock() - newest.capture_time_s > max_age_s
             if silent != self._mocap_silent:
