@@ -207,19 +207,16 @@ class JointSensor(_Sensor[JointSample]):
         self.position_step_rad = 2.0 * math.pi / servo.encoder_counts_per_rev
         self.velocity_step_radps = 0.229 * 2.0 * math.pi / 60.0  # Present Velocity unit: 0.229 rev/min
         self.current_step_a = servo.current_unit_a
+        self._steps = np.repeat([self.position_step_rad, self.velocity_step_radps, self.current_step_a], 4)
         self._noise_scale = np.repeat([config.velocity_noise_radps, config.current_noise_a], 4)
 
     def _measure(self, t_s: float) -> JointSample:
         d = self.plant.data
-        noise = self._noise().tolist()
-        p_step, v_step, i_step = self.position_step_rad, self.velocity_step_radps, self.current_step_a
-        position = [round(q / p_step) * p_step for q in d.qpos[7:11].tolist()]
-        velocity = [round((v + n) / v_step) * v_step for v, n in zip(d.qvel[6:10].tolist(), noise[0:4], strict=True)]
-        current = [
-            round((i + n) / i_step) * i_step
-            for i, n in zip(d.act[self.plant.servo_act].tolist(), noise[4:8], strict=True)
-        ]
-        return JointSample(t_s, np.array(position), np.array(velocity), np.array(current))
+        noise = self._noise()
+        # One rounding for the three registers (np.rint rounds half to even, as Python's round does).
+        raw = np.concatenate((d.qpos[7:11], d.qvel[6:10] + noise[0:4], d.act[self.plant.servo_act] + noise[4:8]))
+        counts = np.rint(raw / self._steps) * self._steps
+        return JointSample(t_s, counts[0:4], counts[4:8], counts[8:12])
 
 
 class ForceTorqueSensor(_Sensor[WrenchSample]):
