@@ -279,7 +279,7 @@ class RigidBodyTracker:
             for b in frame.rigid_bodies
             if b.body_id != self.body_id and b.tracking_valid
         ]
-        last = self.last
+        last, resumed = self.last, False
         if last is not None:
             step_m = float(np.linalg.norm(pose.position_m - last.position_m))
             since_s = max(0.0, pose.capture_time_s - last.capture_time_s)
@@ -287,13 +287,14 @@ class RigidBodyTracker:
             if step_m > self.limits.max_step_m and any(np.linalg.norm(p - last.position_m) <= radius for p in others):
                 return self._reject(RejectReason.SWAP)  # ours went away and another body took its place
             if step_m > self._allowed_step_m(last, pose):
-                if self._resumes_trusted_track(pose):
-                    log.warning("NatNet body %d: back on the track before the jump", self.body_id)
-                    self.on_reacquired_track = False
-                    return self._accept(pose)
-                return self._jump(pose)
+                if not self._resumes_trusted_track(pose):
+                    return self._jump(pose)
+                resumed = True
         if any(np.linalg.norm(p - pose.position_m) <= self.limits.swap_radius_m for p in others):
             return self._reject(RejectReason.SWAP)
+        if resumed:
+            log.warning("NatNet body %d: back on the track before the jump", self.body_id)
+            self.on_reacquired_track = False
         return self._accept(pose)
 
     def _resumes_trusted_track(self, pose: RigidBodyPose) -> bool:
