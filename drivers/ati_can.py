@@ -439,12 +439,17 @@ class AtiNetCanSensor:
         with contextlib.suppress(ValueError):
             self._subscribers.remove(subscription)
 
-    async def tare(self, n_samples: int = 100, timeout_s: float | None = None) -> np.ndarray:
+    async def tare(
+        self, n_samples: int = 100, timeout_s: float | None = None, min_samples: int | None = None
+    ) -> np.ndarray:
         """Average the raw gauges of the next `n_samples` samples (the sensor unloaded) and subtract them
-        from then on. Returns the bias (counts). TareError on a clamped gauge, a board error or timeout;
-        StaleDataError if the samples stop."""
+        from then on. Returns the bias (counts). On the timeout, the samples collected so far make the bias
+        if they are at least `min_samples` (default a quarter of `n_samples`: the bias's noise then grows by
+        at most 2x, to a fifth of one sample's), with a warning. TareError on a clamped gauge, a board error
+        or too few samples in time; StaleDataError if the samples stop."""
         if n_samples < 1:
             raise ValueError("tare needs at least one sample")
+        enough = max(1, n_samples // 4) if min_samples is None else min(max(1, min_samples), n_samples)
         limit_s = timeout_s if timeout_s is not None else 2.0 * n_samples / self.config.sample_rate_hz + 1.0
         collected: list[np.ndarray] = []
         with self.subscribe(maxsize=n_samples) as stream:
@@ -457,9 +462,15 @@ class AtiNetCanSensor:
                             raise TareError(f"ATI F/T: cannot tare on sample {sample.sequence} ({flags})")
                         collected.append(sample.gauges)
             except TimeoutError:
-                raise TareError(
-                    f"ATI F/T: tare got {len(collected)} of {n_samples} samples in {limit_s:.2f} s"
-                ) from None
+                if len(collected) < enough:
+                    raise TareError(
+                        f"ATI F/T: tare got {len(collected)} of {n_samples} samples in {limit_s:.2f} s "
+                        f"(at least {enough} needed)"
+                    ) from None
+                # Seen at a busy start-up (the SITL world loading): answers late, 10-13 samples/s for seconds.
+                log.warning(
+                    "ATI F/T: tare got %d of %d samples in %.2f s: bias from those", len(collected), n_samples, limit_s
+                )
         bias = np.mean(collected, axis=0)
         self._bias = bias
         return bias.copy()

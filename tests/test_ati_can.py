@@ -247,6 +247,21 @@ async def test_saturation_is_flagged() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_slow_tare_takes_the_bias_from_enough_samples_or_refuses() -> None:
+    """The samples a busy start-up delivers in time make the bias if there are enough of them (the
+    runtime's tare waits 5 s for 100; a loaded SITL start-up has given 52 and 67)."""
+    emulator_config = NetCanEmulatorConfig(noise_counts=3.0, seed=7)
+    async with virtual_rig(emulator_config=emulator_config) as (_, _, sensor):
+        await sensor.start()
+        with pytest.raises(TareError, match="at least 100 needed"):
+            await sensor.tare(10_000, timeout_s=0.1, min_samples=100)
+        assert sensor.bias_counts is None
+        bias = await sensor.tare(10_000, timeout_s=0.1, min_samples=5)  # some 50 samples at 500 Hz
+        np.testing.assert_allclose(bias, emulator_config.gauge_offset_counts, atol=3.0)
+        assert sensor.bias_counts is not None
+
+
+@pytest.mark.asyncio
 async def test_tare_refuses_a_saturated_load() -> None:
     async with virtual_rig() as (source, _, sensor):
         await sensor.start()

@@ -76,7 +76,8 @@ SUPERVISOR_PERIOD_S = 0.02
 # After a stop signal the failsafe hands over within back-away + retract time; this bounds it (s), well
 # inside the unit's TimeoutStopSec.
 STOP_SIGNAL_GRACE_S = 8.0
-# The bias is the mean of 100 samples (0.2 s at 500 Hz); a busy start-up may deliver them slower (s).
+# The bias is the mean of 100 samples (0.2 s at 500 Hz); a busy start-up may deliver them slower (s); at the
+# timeout, a quarter of them will do (the driver's `tare`: measured starts gave 52 and 67 in these 5 s).
 TARE_TIMEOUT_S = 5.0
 # The force loop waits this long for a sample before counting the sensor silent once more (s).
 FORCE_SILENCE_S = 0.1
