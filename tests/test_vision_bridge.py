@@ -204,8 +204,9 @@ async def test_a_refit_taken_up_as_the_new_track_is_withheld_while_armed() -> No
             scene.jumped = set(range(start, start + 50))
             await until(lambda: scene.captures > start + 70, "frames after the refit")
             await until(lambda: bridge.natnet is not None and bridge.natnet.stats().reacquisitions == 1, "taken up")
-            withheld, forwarded = bridge.stats.withheld, bridge.stats.forwarded
+            forwarded = bridge.stats.forwarded
             await until(lambda: bridge.stats.forwarded > forwarded + 10, "forwarding again after the refit")
+            withheld = bridge.stats.withheld  # every refit frame handled by now (later ones were forwarded)
             norths = np.array([m.x for m in autopilot.of_type("ODOMETRY")])
             # Disarmed: a refit that lasts is taken up and, the track trusted, forwarded.
             autopilot.base_mode = 0
