@@ -253,6 +253,10 @@ class RigidBodyTracker:
     def _allowed_step_m(self, a: RigidBodyPose, b: RigidBodyPose) -> float:
         return self.limits.max_step_m + self.limits.max_speed_mps * max(0.0, b.capture_time_s - a.capture_time_s)
 
+    def _swap_radius_m(self, a: RigidBodyPose, b: RigidBodyPose) -> float:
+        """How far from `a` our body can be at `b`'s capture, holding or slowing down since."""
+        return self.limits.swap_radius_m + self.limits.swap_speed_mps * max(0.0, b.capture_time_s - a.capture_time_s)
+
     def update(
         self, frame: MocapFrame, capture_time_s: float, receive_time_s: float, server_time_s: float
     ) -> RigidBodyPose | RejectReason:
@@ -282,8 +286,7 @@ class RigidBodyTracker:
         last, resumed = self.last, False
         if last is not None:
             step_m = float(np.linalg.norm(pose.position_m - last.position_m))
-            since_s = max(0.0, pose.capture_time_s - last.capture_time_s)
-            radius = self.limits.swap_radius_m + self.limits.swap_speed_mps * since_s
+            radius = self._swap_radius_m(last, pose)
             if step_m > self.limits.max_step_m and any(np.linalg.norm(p - last.position_m) <= radius for p in others):
                 return self._reject(RejectReason.SWAP)  # ours went away and another body took its place
             if step_m > self._allowed_step_m(last, pose):
@@ -303,9 +306,7 @@ class RigidBodyTracker:
         trusted = self._trusted
         if not self.on_reacquired_track or trusted is None:
             return False
-        since_s = max(0.0, pose.capture_time_s - trusted.capture_time_s)
-        radius = self.limits.swap_radius_m + self.limits.swap_speed_mps * since_s
-        return float(np.linalg.norm(pose.position_m - trusted.position_m)) <= radius
+        return float(np.linalg.norm(pose.position_m - trusted.position_m)) <= self._swap_radius_m(trusted, pose)
 
     def _jump(self, pose: RigidBodyPose) -> RigidBodyPose | RejectReason:
         c = self._candidate

@@ -204,10 +204,10 @@ class JointSensor(_Sensor[JointSample]):
     def __init__(self, plant: Plant, config: EncoderConfig, rng: np.random.Generator) -> None:
         super().__init__(plant, config, rng)
         servo = plant.robot.servo
-        self.position_step_rad = 2.0 * math.pi / servo.encoder_counts_per_rev
-        self.velocity_step_radps = 0.229 * 2.0 * math.pi / 60.0  # Present Velocity unit: 0.229 rev/min
-        self.current_step_a = servo.current_unit_a
-        self._steps = np.repeat([self.position_step_rad, self.velocity_step_radps, self.current_step_a], 4)
+        position_step_rad = 2.0 * math.pi / servo.encoder_counts_per_rev
+        velocity_step_radps = 0.229 * 2.0 * math.pi / 60.0  # Present Velocity unit: 0.229 rev/min
+        # One register unit per value of a sync read: positions, velocities, currents (4 joints each).
+        self._steps = np.repeat([position_step_rad, velocity_step_radps, servo.current_unit_a], 4)
         self._noise_scale = np.repeat([config.velocity_noise_radps, config.current_noise_a], 4)
 
     def _measure(self, t_s: float) -> JointSample:
