@@ -15,17 +15,24 @@ IDENTITY_WXYZ = np.array([1.0, 0.0, 0.0, 0.0])
 _CONJUGATE_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
 
 
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a.tolist()  # Python floats: numpy scalars make this five times slower
-    bw, bx, by, bz = b.tolist()
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
+Quat = tuple[float, float, float, float]
+
+
+def quat_product(a: Sequence[float], b: Sequence[float]) -> Quat:
+    """Hamilton product a b on plain floats: the form for loops run at hundreds of hertz, where numpy's
+    per-call overhead on 4-vectors costs more than the arithmetic (numpy scalars, five times more)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
     )
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array(quat_product(a.tolist(), b.tolist()))
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -98,14 +105,18 @@ def quat_from_rotation_vector(v: np.ndarray) -> np.ndarray:
     return np.array([math.cos(0.5 * angle), s * x, s * y, s * z])
 
 
-def quat_to_rotation_vector(q: np.ndarray) -> np.ndarray:
-    """log: the rotation vector (shortest way round) of a unit quaternion."""
-    w, x, y, z = q.tolist()
+def rotation_vector_of(q: Sequence[float]) -> tuple[float, float, float]:
+    """log: the rotation vector (shortest way round) of a unit quaternion, on plain floats."""
+    w, x, y, z = q
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     s = math.sqrt(x * x + y * y + z * z)
     scale = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
-    return np.array([scale * x, scale * y, scale * z])
+    return (scale * x, scale * y, scale * z)
+
+
+def quat_to_rotation_vector(q: np.ndarray) -> np.ndarray:
+    return np.array(rotation_vector_of(q.tolist()))
 
 
 def quat_to_rpy(q: np.ndarray) -> np.ndarray:

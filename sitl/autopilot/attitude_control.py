@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from companion.geometry import quat_from_matrix_rows
+from companion.geometry import Quat, quat_from_matrix_rows
+from companion.geometry import quat_product as _mul
 from sitl.autopilot.params import AutopilotParams
 
 
@@ -29,20 +30,6 @@ def attitude_from_thrust(thrust_world: np.ndarray, yaw_rad: float) -> np.ndarray
     xx, xy, xz = xx / n, xy / n, xz / n
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
     return np.array(quat_from_matrix_rows((xx, yx, zx), (xy, yy, zy), (xz, yz, zz)))
-
-
-Quat = tuple[float, float, float, float]
-
-
-def _mul(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
 
 
 def _conj(q: Quat) -> Quat:

@@ -23,16 +23,16 @@ import numpy as np
 from companion.geometry import (
     IDENTITY_WXYZ,
     cross3,
-    quat_conjugate,
     quat_from_rotation_vector,
     quat_multiply,
     quat_normalize,
+    quat_product,
     quat_to_matrix,
-    quat_to_rotation_vector,
     quat_to_rpy,
+    rotation_vector_of,
     wrap_angle,
 )
-from sitl.autopilot.state_history import StateHistory
+from sitl.autopilot.state_history import Quaternion, StateHistory, Vector3
 
 # History kept for delayed fixes: longer than any mocap or GNSS latency the world is configured with.
 # A fix older than the history cannot be fused; it is counted and dropped.
@@ -149,23 +149,17 @@ class Estimator:
         if not self.attitude_aided:
             self._gravity_tilt_correction(accel_mps2, dt)
         if dt == 0.0:
-            self._history.append(t_s, self.position, self.velocity, self.quat)
+            self._history.append(t_s, self.position.tolist(), self.velocity.tolist(), self.quat.tolist())
             return
         # Attitude: q <- q * exp(omega dt), normalised.
         w, x, y, z = self.quat.tolist()
         rx, ry, rz = (self.body_rate * dt).tolist()
         angle = math.sqrt(rx * rx + ry * ry + rz * rz)
         c, s = (math.cos(0.5 * angle), math.sin(0.5 * angle) / angle) if angle > 1e-12 else (1.0, 0.5)
-        dw, dx, dy, dz = c, s * rx, s * ry, s * rz
-        w, x, y, z = (
-            w * dw - x * dx - y * dy - z * dz,
-            w * dx + x * dw + y * dz - z * dy,
-            w * dy - x * dz + y * dw + z * dx,
-            w * dz + x * dy - y * dx + z * dw,
-        )
+        w, x, y, z = quat_product((w, x, y, z), (c, s * rx, s * ry, s * rz))
         n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w * n, x * n, y * n, z * n
-        self.quat = np.array([w, x, y, z])
+        quat = (w * n, x * n, y * n, z * n)
+        w, x, y, z = quat
         # Specific force to the world frame, gravity added, bias removed.
         fx, fy, fz = accel_mps2.tolist()
         bx, by, bz = self.accel_bias_world.tolist()
@@ -174,10 +168,11 @@ class Estimator:
         ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz + gy - by
         az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz + gz - bz
         (px, py, pz), (vx, vy, vz), h = self.position.tolist(), self.velocity.tolist(), 0.5 * dt
+        position = (px + (vx + h * ax) * dt, py + (vy + h * ay) * dt, pz + (vz + h * az) * dt)
+        velocity = (vx + ax * dt, vy + ay * dt, vz + az * dt)
+        self.quat, self.position, self.velocity = np.array(quat), np.array(position), np.array(velocity)
         self.acceleration = np.array([ax, ay, az])
-        self.position = np.array([px + (vx + h * ax) * dt, py + (vy + h * ay) * dt, pz + (vz + h * az) * dt])
-        self.velocity = np.array([vx + ax * dt, vy + ay * dt, vz + az * dt])
-        self._history.append(t_s, self.position, self.velocity, self.quat)
+        self._history.append(t_s, position, velocity, quat)
         self._history.drop_before(t_s - HISTORY_S)
 
     def _gravity_tilt_correction(self, accel_mps2: np.ndarray, dt: float) -> None:
@@ -195,7 +190,7 @@ class Estimator:
 
     # --- corrections -----------------------------------------------------------------------------------
 
-    def _state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def _state_at(self, t_s: float) -> tuple[Vector3, Vector3, Quaternion] | None:
         """Buffered (position, velocity, quaternion) at `t_s`; None if `t_s` predates the history."""
         return self._history.state_at(t_s)
 
@@ -224,7 +219,7 @@ class Estimator:
         if past is None:
             self.rejected_stale_fixes += 1
             return False
-        error = wrap_angle(yaw_rad - float(quat_to_rpy(past[2])[2]))
+        error = wrap_angle(yaw_rad - float(quat_to_rpy(np.array(past[2]))[2]))
         correction = quat_from_rotation_vector(np.array([0.0, 0.0, YAW_GAIN_PER_S * GNSS_INTERVAL_S * error]))
         self.quat = quat_normalize(quat_multiply(correction, self.quat))
         return True
@@ -245,20 +240,25 @@ class Estimator:
     def _correct_position(
         self,
         capture_time_s: float,
-        past_position: np.ndarray,
+        past_position: Vector3,
         position_m: np.ndarray,
         mask: FixMask,
         reset_after_outage: bool = False,
         pole_radps: float = POSITION_POLE_RADPS,
     ) -> None:
+        """Written on Python floats, as `predict` is: it runs for every 120 Hz mocap fix."""
         gap = capture_time_s - self._last_position_fix_s
         interval = min(max(gap, MIN_FIX_INTERVAL_S), MAX_FIX_INTERVAL_S)
         self._last_position_fix_s = max(self._last_position_fix_s, capture_time_s)
-        error = position_m - past_position
+        (fx, fy, fz), (bx, by, bz) = position_m.tolist(), past_position
+        ex, ey, ez = fx - bx, fy - by, fz - bz
         if not mask.horizontal:
-            error[0:2] = 0.0
+            ex = ey = 0.0
         if not mask.vertical:
-            error[2] = 0.0
+            ez = 0.0
+        dp: Vector3
+        dv: Vector3
+        da: Vector3
         if reset_after_outage and gap > AIDING_TIMEOUT_S:
             # The first vision fix after an outage: the position is reset to it, as EKF2 resets on a fix
             # after its aiding timed out; velocity and bias are left to the fixes that follow. The
@@ -266,32 +266,43 @@ class Estimator:
             # kicked the autopilot's hold by 4 cm towards the wall in SITL (MOCAP_STALE row, 1 s dropout).
             # Not for GNSS (its first fix is 5 cm-noisy): with the reset the reboot row's hold swung 0.45 and
             # 0.47 m, with the observer's step 0.20-0.42 m (2 and 4 flights).
-            dp, dv, da = error, np.zeros(3), np.zeros(3)
+            dp, dv, da = (ex, ey, ez), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             self.position_resets += 1
-            self.last_position_reset_m = dp.copy()
+            self.last_position_reset_m = np.array(dp)
         else:
             k_p, k_v, k_b = position_correction_gains(interval, pole_radps)
-            dp, dv, da = k_p * error, k_v * error, k_b * error
+            dp, dv, da = (k_p * ex, k_p * ey, k_p * ez), (k_v * ex, k_v * ey, k_v * ez), (k_b * ex, k_b * ey, k_b * ez)
         self.accel_bias_world = self.accel_bias_world - da
 
         # The correction, made at the capture time, has since moved every later state: the buffered
         # ones and the present one alike.
         self._history.correct(capture_time_s, dp, dv, da)
         tau = (self.t_s if self.t_s is not None else capture_time_s) - capture_time_s
-        self.position = self.position + dp + (dv + (0.5 * tau) * da) * tau
-        self.velocity = self.velocity + dv + da * tau
+        h = 0.5 * tau
+        (px, py, pz), (vx, vy, vz) = self.position.tolist(), self.velocity.tolist()
+        self.position = np.array([
+            px + dp[0] + (dv[0] + h * da[0]) * tau,
+            py + dp[1] + (dv[1] + h * da[1]) * tau,
+            pz + dp[2] + (dv[2] + h * da[2]) * tau,
+        ])  # fmt: skip
+        self.velocity = np.array([vx + dv[0] + da[0] * tau, vy + dv[1] + da[1] * tau, vz + dv[2] + da[2] * tau])
 
     def _correct_attitude(
-        self, capture_time_s: float, past_quat: np.ndarray, quaternion_wxyz: np.ndarray, use_yaw: bool
+        self, capture_time_s: float, past_quat: Quaternion, quaternion_wxyz: np.ndarray, use_yaw: bool
     ) -> None:
+        """The error rotation from the buffered attitude to the fix, in the body frame, log(q_past* q_fix);
+        a fraction of it per second of fix interval corrects the attitude and the gyro bias. On Python
+        floats (the same arithmetic as the `companion.geometry` quaternion functions), but for the two
+        normalisations, kept on numpy so that the estimate is the same to the last bit."""
         interval = min(max(capture_time_s - self._last_attitude_fix_s, 1e-3), 0.1)
         self._last_attitude_fix_s = max(self._last_attitude_fix_s, capture_time_s)
-        error_body = quat_to_rotation_vector(quat_multiply(quat_conjugate(past_quat), quaternion_wxyz))
+        pw, px, py, pz = past_quat
+        error_body = np.array(rotation_vector_of(quat_product((pw, -px, -py, -pz), quaternion_wxyz.tolist())))
         if not use_yaw:
-            up_body = quat_to_matrix(past_quat).T @ np.array([0.0, 0.0, 1.0])
+            up_body = quat_to_matrix(np.array(past_quat)).T @ np.array([0.0, 0.0, 1.0])
             error_body = error_body - up_body * float(error_body @ up_body)
         correction = quat_from_rotation_vector((ATTITUDE_GAIN_PER_S * interval) * error_body)
-        self.quat = quat_normalize(quat_multiply(self.quat, correction))
+        self.quat = quat_normalize(np.array(quat_product(self.quat.tolist(), correction.tolist())))
         self.gyro_bias -= (GYRO_BIAS_GAIN_PER_S * interval) * error_body
 
     # --- outputs ----------------------------------------------------------------------------------------
@@ -325,4 +336,4 @@ class Estimator:
         self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
         self._last_position_fix_s = self._last_attitude_fix_s = t_s
         self._history.clear()
-        self._history.append(self.t_s, self.position, self.velocity, self.quat)
+        self._history.append(self.t_s, self.position.tolist(), self.velocity.tolist(), self.quat.tolist())

@@ -1,79 +1,81 @@
 """The estimator's buffer of past states, for fusing delayed fixes against the state at their capture time.
 
-Rows live in preallocated arrays: a delayed fix corrects every buffered state since its capture time,
-and doing that on whole array slices costs a few numpy calls instead of a few per row (the mocap's
-120 Hz fixes each touch the five or six IMU samples of their latency).
+Rows are lists of Python floats (t, px, py, pz, vx, vy, vz, qw, qx, qy, qz) in a deque: a fix drops the
+rows older than its capture time, so the live rows are the few IMU samples of the mocap's latency, and
+on those plain float arithmetic costs less than numpy's per-call overhead (measured: appending a row
+0.4 against 3.8 us, a correction 3 against 10 us).
 """
 
 from __future__ import annotations
 
-import numpy as np
+from collections import deque
+from collections.abc import Sequence
 
-# Rows allocated; the live rows move back to the front when the end is reached. More than any history
-# the estimator keeps (HISTORY_S at the IMU rate), so a row is dropped only by age.
+# Rows kept at most; more than any history the estimator keeps (HISTORY_S at the IMU rate), so a row is
+# dropped only by age.
 CAPACITY = 512
+
+Vector3 = tuple[float, float, float]
+Quaternion = tuple[float, float, float, float]
 
 
 class StateHistory:
     """Time-ordered (t, position, velocity, quaternion) rows."""
 
     def __init__(self, capacity: int = CAPACITY) -> None:
-        self._t = np.zeros(capacity)
-        self._p = np.zeros((capacity, 3))
-        self._v = np.zeros((capacity, 3))
-        self._q = np.zeros((capacity, 4))
-        self._start = 0
-        self._end = 0
+        self._rows: deque[list[float]] = deque(maxlen=capacity)
 
     def __len__(self) -> int:
-        return self._end - self._start
+        return len(self._rows)
 
     def clear(self) -> None:
-        self._start = self._end = 0
+        self._rows.clear()
 
-    def append(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray, quat_wxyz: np.ndarray) -> None:
-        if self._end == len(self._t):
-            if self._start == 0:
-                self._start = 1  # full of rows younger than the age limit: the oldest goes
-            n = self._end - self._start
-            for array in (self._t, self._p, self._v, self._q):
-                array[:n] = array[self._start : self._end]
-            self._start, self._end = 0, n
-        k = self._end
-        self._t[k] = t_s
-        self._p[k] = position_m
-        self._v[k] = velocity_mps
-        self._q[k] = quat_wxyz
-        self._end = k + 1
+    def append(
+        self, t_s: float, position_m: Sequence[float], velocity_mps: Sequence[float], quat_wxyz: Sequence[float]
+    ) -> None:
+        """A new row (the oldest goes when the buffer is full)."""
+        px, py, pz = position_m
+        vx, vy, vz = velocity_mps
+        qw, qx, qy, qz = quat_wxyz
+        self._rows.append([t_s, float(px), float(py), float(pz), float(vx), float(vy), float(vz),
+                           float(qw), float(qx), float(qy), float(qz)])  # fmt: skip
 
     def drop_before(self, t_s: float) -> None:
         """Forget the rows older than `t_s`."""
-        if self._start < self._end and self._t[self._start] < t_s:
-            self._start += int(np.searchsorted(self._t[self._start : self._end], t_s, side="left"))
+        rows = self._rows
+        while rows and rows[0][0] < t_s:
+            rows.popleft()
 
-    def state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def state_at(self, t_s: float) -> tuple[Vector3, Vector3, Quaternion] | None:
         """The last row not after `t_s`, its position moved on by its velocity to `t_s` (fixes and IMU
         samples are not on the same time grid); None if `t_s` predates every row.
 
         Fixes arrive in capture order, so the rows before that one are dropped: no later fix needs them.
         """
-        live = self._t[self._start : self._end]
-        k = int(np.searchsorted(live, t_s + 1e-9, side="right")) - 1
-        if k < 0:
+        rows, limit = self._rows, t_s + 1e-9
+        if not rows or rows[0][0] > limit:
             return None
-        self._start += k
-        i = self._start
-        t, v = self._t[i], self._v[i].copy()
-        return self._p[i] + v * (t_s - t), v, self._q[i].copy()
+        while len(rows) > 1 and rows[1][0] <= limit:
+            rows.popleft()
+        t, px, py, pz, vx, vy, vz, qw, qx, qy, qz = rows[0]
+        dt = t_s - t
+        return (px + vx * dt, py + vy * dt, pz + vz * dt), (vx, vy, vz), (qw, qx, qy, qz)
 
-    def correct(self, capture_time_s: float, dp: np.ndarray, dv: np.ndarray, da: np.ndarray) -> None:
+    def correct(self, capture_time_s: float, dp: Vector3, dv: Vector3, da: Vector3) -> None:
         """Apply a correction made at `capture_time_s` to every row: a row taken tau later moves by
         dv tau + da tau^2 / 2 beyond dp and its velocity by da tau (exact: the prediction integrates
         a constant acceleration change exactly)."""
-        rows = slice(self._start, self._end)
-        tau = (self._t[rows] - capture_time_s)[:, None]
-        # Added term by term, in the order the present state is corrected in (the same floats).
-        self._p[rows] += dp
-        self._p[rows] += (dv + (0.5 * tau) * da) * tau
-        self._v[rows] += dv
-        self._v[rows] += da * tau
+        dpx, dpy, dpz = dp
+        dvx, dvy, dvz = dv
+        dax, day, daz = da
+        for row in self._rows:
+            tau = row[0] - capture_time_s
+            h = 0.5 * tau
+            # Added term by term, in the order the present state is corrected in (the same floats).
+            row[1] = row[1] + dpx + (dvx + h * dax) * tau
+            row[2] = row[2] + dpy + (dvy + h * day) * tau
+            row[3] = row[3] + dpz + (dvz + h * daz) * tau
+            row[4] = row[4] + dvx + dax * tau
+            row[5] = row[5] + dvy + day * tau
+            row[6] = row[6] + dvz + daz * tau
