@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, NamedTuple, TypeVar
 
 import mujoco
 import numpy as np
@@ -31,9 +31,11 @@ from sitl.plant.world import (
 
 SampleT = TypeVar("SampleT")
 
+# Samples are NamedTuples: made over a thousand times per simulated second, they cost half as much to
+# build as frozen dataclasses, and are as immutable.
 
-@dataclass(frozen=True)
-class MocapFrame:
+
+class MocapFrame(NamedTuple):
     """Rigid-body pose as a motion-capture system reports it (world frame)."""
 
     capture_time_s: float
@@ -42,8 +44,7 @@ class MocapFrame:
     """Platform-to-world rotation."""
 
 
-@dataclass(frozen=True)
-class ImuSample:
+class ImuSample(NamedTuple):
     capture_time_s: float
     gyro_radps: np.ndarray
     """Body rates, platform frame."""
@@ -51,8 +52,7 @@ class ImuSample:
     """Specific force (acceleration minus gravity), platform frame: +g along z_a at rest."""
 
 
-@dataclass(frozen=True)
-class JointSample:
+class JointSample(NamedTuple):
     """What a sync read of the four servos returns, in SI units after the XM430's quantisation."""
 
     capture_time_s: float
@@ -61,8 +61,7 @@ class JointSample:
     current_a: np.ndarray
 
 
-@dataclass(frozen=True)
-class WrenchSample:
+class WrenchSample(NamedTuple):
     """Wrench applied to the tool by its surroundings, in the sensor frame (link 4's axes)."""
 
     capture_time_s: float

@@ -23,10 +23,14 @@ class ServoModel:
         """Current the servo actually drives for a goal current at the present joint speed (A)."""
         limit, stall, no_load = self.spec.current_limit_a, self.stall_current_a, self.spec.no_load_speed_radps
         out = []
+        # Clamps as conditional expressions: this runs for 4 servos at the arm rate, where the builtin
+        # min and max calls cost more than the comparisons.
         for goal, speed in zip(goal_current_a.tolist(), joint_velocity_radps.tolist(), strict=True):
             ratio = speed / no_load
             # Driving with the motion the back-EMF eats into the supply; against it, it adds.
-            upper = max(0.0, min(limit, stall * (1.0 - ratio)))
-            lower = min(0.0, max(-limit, -stall * (1.0 + ratio)))
-            out.append(min(upper, max(lower, goal)))
+            upper = stall * (1.0 - ratio)
+            upper = limit if upper > limit else (upper if upper > 0.0 else 0.0)
+            lower = -stall * (1.0 + ratio)
+            lower = -limit if lower < -limit else (lower if lower < 0.0 else 0.0)
+            out.append(upper if goal > upper else (lower if goal < lower else goal))
         return np.array(out)
