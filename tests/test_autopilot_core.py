@@ -73,7 +73,7 @@ def test_attitude_from_thrust_points_body_z_along_the_thrust() -> None:
         thrust = rng.normal(size=3)
         thrust[2] = abs(thrust[2]) + 0.2
         yaw = rng.uniform(-math.pi, math.pi)
-        R = quat_to_matrix(attitude_from_thrust(thrust, yaw))
+        R = quat_to_matrix(np.array(attitude_from_thrust(thrust.tolist(), yaw)))
         np.testing.assert_allclose(R[:, 2], thrust / np.linalg.norm(thrust), atol=1e-12)
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
         # The heading: body x projected on the horizontal plane points along the yaw.
@@ -86,10 +86,10 @@ def test_attitude_controller_is_proportional_for_small_errors() -> None:
     control = AttitudeController(params)
     error = np.array([0.01, -0.02, 0.0])
     q = np.array([1.0, 0.0, 0.0, 0.0])
-    rate = control.update(q, quat_from_rotation_vector(error))
+    rate = control.update(q, tuple(quat_from_rotation_vector(error).tolist()))
     np.testing.assert_allclose(rate, [params.MC_ROLL_P * 0.01, params.MC_PITCH_P * -0.02, 0.0], rtol=1e-3)
     # A pure yaw error is followed with the yaw gain, weighted.
-    rate = control.update(q, rpy_to_quat(np.array([0.0, 0.0, 0.02])))
+    rate = control.update(q, tuple(rpy_to_quat(np.array([0.0, 0.0, 0.02])).tolist()))
     assert rate[2] == pytest.approx(params.MC_YAW_P * params.MC_YAW_WEIGHT * 0.02, rel=1e-2)
 
 

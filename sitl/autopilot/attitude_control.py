@@ -8,6 +8,7 @@ MC_YAW_WEIGHT, so that a yaw error never costs thrust-direction accuracy.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -16,9 +17,10 @@ from companion.geometry import quat_product as _mul
 from sitl.autopilot.params import AutopilotParams
 
 
-def attitude_from_thrust(thrust_world: np.ndarray, yaw_rad: float) -> np.ndarray:
-    """Quaternion whose z axis is the thrust direction and whose heading is `yaw_rad`."""
-    zx, zy, zz = thrust_world.tolist()
+def attitude_from_thrust(thrust_world: Sequence[float], yaw_rad: float) -> Quat:
+    """Quaternion whose z axis is the thrust direction and whose heading is `yaw_rad` (plain floats, for
+    the flight controller's full-rate loop)."""
+    zx, zy, zz = thrust_world
     norm = math.sqrt(zx * zx + zy * zy + zz * zz)
     zx, zy, zz = (zx / norm, zy / norm, zz / norm) if norm > 1e-9 else (0.0, 0.0, 1.0)
     # x = y_course x z with y_course = (-sin yaw, cos yaw, 0), the heading's left axis.
@@ -29,7 +31,7 @@ def attitude_from_thrust(thrust_world: np.ndarray, yaw_rad: float) -> np.ndarray
         xx, xy, xz, n = cy, sy, 0.0, 1.0
     xx, xy, xz = xx / n, xy / n, xz / n
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return np.array(quat_from_matrix_rows((xx, yx, zx), (xy, yy, zy), (xz, yz, zz)))
+    return quat_from_matrix_rows((xx, yx, zx), (xy, yy, zy), (xz, yz, zz))
 
 
 def _conj(q: Quat) -> Quat:
@@ -62,13 +64,12 @@ class AttitudeController:
             math.radians(v) for v in (params.MC_ROLLRATE_MAX, params.MC_PITCHRATE_MAX, params.MC_YAWRATE_MAX)
         )
 
-    def update(self, q: np.ndarray, q_sp: np.ndarray, yawspeed_radps: float = 0.0) -> np.ndarray:
+    def update(self, q: np.ndarray, q_sp: Quat, yawspeed_radps: float = 0.0) -> tuple[float, float, float]:
         """Body-rate setpoint (rad/s, platform frame) for attitude `q` towards `q_sp` (both body-to-world)."""
         qa: Quat = tuple(q.tolist())
-        qd: Quat = tuple(q_sp.tolist())
-        q_red = _mul(_shortest_rotation(_z_axis(qa), _z_axis(qd)), qa)
+        q_red = _mul(_shortest_rotation(_z_axis(qa), _z_axis(q_sp)), qa)
         # Blend in only part of the remaining yaw rotation about the thrust axis.
-        q_mix = _mul(_conj(q_red), qd)
+        q_mix = _mul(_conj(q_red), q_sp)
         if q_mix[0] < 0.0:
             q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
         w = min(1.0, max(-1.0, q_mix[0]))
@@ -81,8 +82,8 @@ class AttitudeController:
         # Yaw-rate feed-forward about the world z axis, expressed in the body frame (third row of R).
         qw, qx, qy, qz = qa
         world_z = (2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy))
-        rates = [
+        rx, ry, rz = (
             min(lim, max(-lim, sign * e * k + wz * yawspeed_radps))
             for e, k, wz, lim in zip(q_err[1:], self.gains, world_z, self.rate_limit_radps, strict=True)
-        ]
-        return np.array(rates)
+        )
+        return rx, ry, rz

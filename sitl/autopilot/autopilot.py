@@ -297,12 +297,13 @@ class Autopilot:
             )
             self.thrust_setpoint = self._thrust_attitude.thrust_world
         out = self._thrust_attitude
-        q_sp = attitude_from_thrust(out.thrust_world, out.yaw_rad)
+        # Attitude and rate loops on plain floats (tuples between them: no numpy call per 3-vector).
+        q_sp = attitude_from_thrust(out.thrust_world.tolist(), out.yaw_rad)
         rate_sp = self.attitude_control.update(est.quat, q_sp, out.yawspeed_radps)
         torque = self.rate_control.update(dt, rate_sp, est.body_rate, integrate=not self.state.landed)
         # The collective along the body z axis: the thrust vector projected on the present attitude.
         collective = float(out.thrust_world @ quat_z_axis(est.quat))
-        u = np.array([max(collective, 0.0), *torque.tolist()])
+        u = np.array([max(collective, 0.0), *torque])
         self.rotor_speed_cmd = self.mixer.rotor_speeds_radps(self.mixer.allocate(u))
         return self.rotor_speed_cmd
 

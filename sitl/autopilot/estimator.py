@@ -153,7 +153,7 @@ class Estimator:
             return
         # Attitude: q <- q * exp(omega dt), normalised.
         w, x, y, z = self.quat.tolist()
-        rx, ry, rz = (self.body_rate * dt).tolist()
+        rx, ry, rz = (r * dt for r in self.body_rate.tolist())
         angle = math.sqrt(rx * rx + ry * ry + rz * rz)
         c, s = (math.cos(0.5 * angle), math.sin(0.5 * angle) / angle) if angle > 1e-12 else (1.0, 0.5)
         w, x, y, z = quat_product((w, x, y, z), (c, s * rx, s * ry, s * rz))

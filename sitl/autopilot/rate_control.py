@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -31,7 +32,7 @@ class RateController:
         self._last_rate = None
         self._rate_derivative = [0.0, 0.0, 0.0]
 
-    def update(self, dt_s: float, rate_sp: np.ndarray, rate: np.ndarray, integrate: bool = True) -> np.ndarray:
+    def update(self, dt_s: float, rate_sp: Sequence[float], rate: np.ndarray, integrate: bool = True) -> list[float]:
         """Normalised torque (u_roll, u_pitch, u_yaw) for the body-rate setpoint (rad/s)."""
         omega = rate.tolist()
         if self._last_rate is not None and dt_s > 0.0:
@@ -43,11 +44,11 @@ class RateController:
         self._last_rate = omega
         torque, integral = [], []
         for sp, w, i, dw, kp, ki, kd, lim in zip(
-            rate_sp.tolist(), omega, self.integral, self._rate_derivative, self.kp, self.ki, self.kd,
+            rate_sp, omega, self.integral, self._rate_derivative, self.kp, self.ki, self.kd,
             self.integral_limit, strict=True,
         ):  # fmt: skip
             error = sp - w
             torque.append(kp * error + i - kd * dw)
             integral.append(min(lim, max(-lim, i + ki * error * dt_s)) if integrate else i)
         self.integral = integral
-        return np.array(torque)
+        return torque

@@ -169,10 +169,11 @@ class ImuSensor(_Sensor[ImuSample]):
 
     def __init__(self, plant: Plant, config: ImuConfig, rng: np.random.Generator) -> None:
         super().__init__(plant, config, rng)
-        self.gyro_bias = np.zeros(3)
-        self.accel_bias = np.zeros(3)
+        self.bias = np.zeros(6)
+        """Gyro (rad/s) then accelerometer (m/s^2) bias, each a random walk."""
         self._gyro = plant.model.sensor(NAMES.gyro_sensor).adr[0]
-        self._accel = plant.model.sensor(NAMES.accel_sensor).adr[0]
+        if plant.model.sensor(NAMES.accel_sensor).adr[0] != self._gyro + 3:
+            raise ValueError("the plant's accelerometer must follow its gyro in MuJoCo's sensor data")
         root_dt = math.sqrt(self.period_s)
         # One draw per sample: gyro bias walk, accelerometer bias walk, gyro noise, accelerometer noise.
         self._noise_scale = np.repeat(
@@ -187,12 +188,10 @@ class ImuSensor(_Sensor[ImuSample]):
 
     def _measure(self, t_s: float) -> ImuSample:
         noise = self._noise()
-        self.gyro_bias += noise[0:3]
-        self.accel_bias += noise[3:6]
-        data = self.plant.data.sensordata
-        gyro = data[self._gyro : self._gyro + 3] + self.gyro_bias + noise[6:9]
-        accel = data[self._accel : self._accel + 3] + self.accel_bias + noise[9:12]
-        return ImuSample(t_s, gyro, accel)
+        self.bias += noise[0:6]
+        # Gyro and accelerometer as one 6-vector: half the numpy calls of two 3-vectors, at the IMU rate.
+        reading = self.plant.data.sensordata[self._gyro : self._gyro + 6] + self.bias + noise[6:12]
+        return ImuSample(t_s, reading[0:3], reading[3:6])
 
 
 class JointSensor(_Sensor[JointSample]):
@@ -211,9 +210,9 @@ class JointSensor(_Sensor[JointSample]):
 
     def _measure(self, t_s: float) -> JointSample:
         d = self.plant.data
-        noise = self._noise()
         # One rounding for the three registers (np.rint rounds half to even, as Python's round does).
-        raw = np.concatenate((d.qpos[7:11], d.qvel[6:10] + noise[0:4], d.act[self.plant.servo_act] + noise[4:8]))
+        raw = np.concatenate((d.qpos[7:11], d.qvel[6:10], d.act[self.plant.servo_act]))
+        raw[4:12] += self._noise()
         counts = np.rint(raw / self._steps) * self._steps
         return JointSample(t_s, counts[0:4], counts[4:8], counts[8:12])
 
@@ -224,16 +223,14 @@ class ForceTorqueSensor(_Sensor[WrenchSample]):
     def __init__(self, plant: Plant, config: ForceSensorConfig, rng: np.random.Generator) -> None:
         super().__init__(plant, config, rng)
         self._force = plant.model.sensor(NAMES.force_sensor).adr[0]
-        self._torque = plant.model.sensor(NAMES.torque_sensor).adr[0]
+        if plant.model.sensor(NAMES.torque_sensor).adr[0] != self._force + 3:
+            raise ValueError("the plant's torque sensor must follow its force sensor in MuJoCo's sensor data")
         self._noise_scale = np.repeat([config.force_noise_n, config.torque_noise_nm], 3)
 
     def _measure(self, t_s: float) -> WrenchSample:
-        data = self.plant.data.sensordata
-        noise = self._noise()
         # MuJoCo reports the force the tool exerts on link 4; the sensor reports the load on the tool.
-        force = noise[0:3] - data[self._force : self._force + 3]
-        torque = noise[3:6] - data[self._torque : self._torque + 3]
-        return WrenchSample(t_s, force, torque)
+        wrench = self._noise() - self.plant.data.sensordata[self._force : self._force + 6]
+        return WrenchSample(t_s, wrench[0:3], wrench[3:6])
 
 
 class PlantSensors:
