@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from companion import __version__
+from companion.analysis.contact_losses import contact_losses
 from companion.analysis.recording import AXES, Recording
 
 if TYPE_CHECKING:
@@ -48,9 +49,6 @@ ARRIVAL_FRACTION = 0.1
 ARRIVAL_MIN_M = 0.02
 SETTLING_BAND_M = 0.02
 OVERSHOOT_MIN_STEP_M = 0.05
-# Contact: the force counts as lost after this long at zero (s), and "zero" is below this (N).
-CONTACT_LOSS_S = 0.05
-CONTACT_FORCE_THRESHOLD_N = 0.05
 LAST_WINDOW_S = 3.0
 
 
@@ -186,8 +184,8 @@ def contact_metrics(recording: Recording, wall_normal: np.ndarray, wall_point: n
     else:
         t = recording.time("truth")
         force = recording.vector("truth", "contact_force_n") @ wall_normal
-    touching = force > CONTACT_FORCE_THRESHOLD_N
-    if not touching.any():
+    found = contact_losses(t, force)
+    if found.first_contact_index is None:
         return {
             "peak_force_n": 0.0,
             "first_contact_s": None,
@@ -198,16 +196,7 @@ def contact_metrics(recording: Recording, wall_normal: np.ndarray, wall_point: n
             "max_joint_error_rad": None,
             "max_z_error_m": None,
         }
-    first = int(np.argmax(touching))
-    losses, off_since = 0, None
-    for ti, on in zip(t[first:], touching[first:], strict=True):
-        if on:
-            off_since = None
-        elif off_since is None:
-            off_since = ti
-        elif ti - off_since > CONTACT_LOSS_S and off_since >= 0.0:
-            losses += 1
-            off_since = -math.inf  # counted; wait for the next touch
+    first = found.first_contact_index
     last = t >= t[-1] - LAST_WINDOW_S
     tt = recording.time("truth")
     ee = recording.vector("truth", "ee_position_m")
@@ -221,7 +210,7 @@ def contact_metrics(recording: Recording, wall_normal: np.ndarray, wall_point: n
         "first_contact_s": float(t[first]),
         "mean_force_last3s_n": float(force[last].mean()),
         "std_force_last3s_n": float(force[last].std()),
-        "contact_losses": losses,
+        "contact_losses": found.losses,
         "max_penetration_m": max(0.0, float(penetration.max())),
         "max_joint_error_rad": float(np.abs(joints[after] - joint_ref[after]).max()),
         "max_z_error_m": float(np.abs(ee[after, 2] - target[after, 2]).max()),

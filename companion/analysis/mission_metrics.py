@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.analysis.metrics import CONTACT_FORCE_THRESHOLD_N, CONTACT_LOSS_S
+from companion.analysis.contact_losses import contact_losses
 from companion.analysis.recording import Recording
 
 ARRIVAL_BAND_M = 0.02
@@ -57,7 +57,7 @@ class ContactMetrics:
     std_force_n: float
     peak_force_n: float
     contact_losses: int
-    """Times the force fell below the contact threshold for longer than `CONTACT_LOSS_S` once touching."""
+    """Times the force was zero for a whole `contact_losses.CONTACT_LOSS_S` once touching."""
 
 
 def step_windows(events: Sequence[tuple[float, str]]) -> list[StepWindow]:
@@ -155,22 +155,5 @@ def _contact(recording: Recording, w: StepWindow, end_s: float) -> ContactMetric
         float(force.mean()),
         float(force.std()),
         float(force.max()),
-        _losses(times, force),
+        contact_losses(times, force).losses,
     )
-
-
-def _losses(times: np.ndarray, force: np.ndarray) -> int:
-    touching = force > CONTACT_FORCE_THRESHOLD_N
-    if not touching.any():
-        return 0
-    losses, off_since = 0, None
-    first = int(np.argmax(touching))
-    for ti, on in zip(times[first:], touching[first:], strict=True):
-        if on:
-            off_since = None
-        elif off_since is None:
-            off_since = ti
-        elif ti - off_since > CONTACT_LOSS_S:
-            losses += 1
-            off_since = float("inf")  # counted; wait for the next touch
-    return losses
