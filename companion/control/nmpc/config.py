@@ -68,7 +68,13 @@ class NmpcConfig(StrictModel):
 
     # --- hard constraints (Table 4) -----------------------------------------------------------------
     min_duct_wall_distance_m: Positive = 0.215
-    """d_WE,min (E33), for every duct centre and every predicted state."""
+    """d_WE,min (E33): what every duct centre must keep from the wall, as flown."""
+    duct_wall_margin_m: NonNegative = 0.005
+    """BEYOND: every predicted state keeps d_WE,min plus this margin, for the platform's tracking error,
+    which the planner does not command. Measured on S2 (lockstep, seeds 0-4, unilateral admittance):
+    without a margin the ducts came to 0.2147 m (seed 1, 9 samples inside the bound), with 5 mm to
+    0.2199-0.2240 m; a 2 cm margin (a mission's, `companion.mission.planner_limits`) left the arm
+    reaching 2 cm farther and lost contact more often (15 true losses over the five seeds against 10)."""
     min_ee_platform_distance_m: Positive = 0.445
     """d_e,min (E34): self-collision bound on |p_e^a(q)|."""
     joint_lower_limit_rad: Vec4 | None = None

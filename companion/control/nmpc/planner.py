@@ -125,7 +125,7 @@ class ConstraintViolations:
     """Worst violation of each constraint family over the returned plan (0 when satisfied)."""
 
     duct_wall_m: float
-    """E33: d_WE,min - d over all ducts and predicted states (m)."""
+    """E33: d_WE,min + the margin - d over all ducts and predicted states (m)."""
     self_collision_m: float
     """E34: d_e,min - |p_e^a| (m)."""
     joint_limit_rad: float

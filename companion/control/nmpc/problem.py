@@ -424,7 +424,8 @@ def problem_bounds(problem: NmpcProblem, robot: RobotDescription, config: NmpcCo
     u_lo, u_hi = config.input_limits(robot)
     q_lo, q_hi = config.joint_limits_rad(robot)
     du_lo, du_hi = config.increment_limits()
-    step_lo = np.r_[np.full(N_DUCTS, config.min_duct_wall_distance_m), config.min_ee_platform_distance_m**2, q_lo]
+    planned_d_we = config.min_duct_wall_distance_m + config.duct_wall_margin_m
+    step_lo = np.r_[np.full(N_DUCTS, planned_d_we), config.min_ee_platform_distance_m**2, q_lo]
     step_hi = np.r_[np.full(N_DUCTS + 1, np.inf), q_hi]
     lbw = np.r_[np.tile(u_lo, n_m), np.zeros(problem.n_slacks)]
     ubw = np.r_[np.tile(u_hi, n_m), np.full(problem.n_slacks, np.inf)]
