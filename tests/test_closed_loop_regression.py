@@ -18,8 +18,8 @@ from sitl.scenario import load_scenario
 pytestmark = pytest.mark.slow
 
 
-def _metrics(name: str, tmp_path: Path) -> dict[str, Any]:
-    return run_scenario(load_scenario(name), 0, tmp_path / name, figures=False).metrics
+def _metrics(name: str, tmp_path: Path, seed: int = 0) -> dict[str, Any]:
+    return run_scenario(load_scenario(name), seed, tmp_path / name, figures=False).metrics
 
 
 def _assert_safe(m: dict[str, Any]) -> None:
@@ -35,18 +35,26 @@ def test_s1_step_arrives_in_time_with_little_overshoot(tmp_path: Path) -> None:
     _assert_safe(m)
 
 
-def test_s2_paper_admittance_touches_lightly_and_safely(tmp_path: Path) -> None:
-    contact = (m := _metrics("S2", tmp_path))["contact"]
+# Seed 1 as well: without the planner's 5 mm duct-wall margin its ducts went 0.3 mm inside d_WE,min on S2
+# and 0.6 mm on S2-force-2N, where seed 0 kept 3 mm clear.
+@pytest.mark.parametrize("seed", [0, 1])
+def test_s2_paper_admittance_touches_lightly_and_safely(seed: int, tmp_path: Path) -> None:
+    contact = (m := _metrics("S2", tmp_path, seed))["contact"]
     assert contact["first_contact_s"] is not None
-    # Table 5's k_d = 1 N/m against a target 2 cm behind the wall: a light touch (measured 0.35 N peak).
+    # Table 5's k_d = 1 N/m against a target 2 cm behind the wall: a light touch (measured 0.35 and 0.40 N peak).
     assert 0.1 <= contact["peak_force_n"] <= 1.0
     assert contact["max_penetration_m"] <= 0.002
+    # Not yet none (the issue's bar): measured 2 and 2 (as on the plant's true force), 4 and 6 on the true
+    # force before the admittance yielded only while the wall pushes (docs/design.md, decision 26).
+    assert contact["contact_losses"] <= 4
     _assert_safe(m)
 
 
-@pytest.mark.parametrize(("name", "force_n"), [("S2-force-1N", 1.0), ("S2-force-2N", 2.0)])
-def test_force_setpoint_mode_holds_the_requested_force(name: str, force_n: float, tmp_path: Path) -> None:
-    contact = (m := _metrics(name, tmp_path))["contact"]
+@pytest.mark.parametrize(
+    ("name", "force_n", "seed"), [("S2-force-1N", 1.0, 0), ("S2-force-2N", 2.0, 0), ("S2-force-2N", 2.0, 1)]
+)
+def test_force_setpoint_mode_holds_the_requested_force(name: str, force_n: float, seed: int, tmp_path: Path) -> None:
+    contact = (m := _metrics(name, tmp_path, seed))["contact"]
     assert contact["mean_force_last3s_n"] == pytest.approx(force_n, abs=0.1)
     # At most the first touch's bounce: with the arm's gains through its inertia (docs/design.md, decision
     # 21) the 1 N run leaves the wall once, for 0.16 s, 0.1 s after touching, then holds (2 N: none).

@@ -47,6 +47,14 @@ class AdmittanceConfig(StrictModel):
     the arm's own lag would otherwise ring. Measured on S2-force-1N/2N (lockstep, seeds 0-2, with the
     contact feed-forward of ControlCore): b = 45 settles every run within 0.07 N of the request in the
     last 3 s; 60 left 1.10 N (seed 1)."""
+    unilateral_below_n: NonNegative | None = 0.05
+    """BEYOND: below this force (N) the surface no longer pushes, so the yield stops moving away from it:
+    the filtered force is cut down to the force and an outward yield rate is zeroed (None: the paper's
+    E43-E45 throughout). Otherwise the 50 ms filter and m_d / b_d carry the yield on by about
+    F_peak / b_d (T_f + m_d / b_d) after a short impact, and the tool backs off the wall it has just
+    touched. The gains are Table 5's whenever the force is there. Measured on S2 (lockstep, seeds 0-4,
+    contact released at the same 0.05 N, counted on the plant's true force): contact lost 1/4/5/2/4 times
+    after first contact without, 1/1/3/1/2 with (no duct-wall margin in the planner either time)."""
     max_yield_m: Positive = 0.10
     """Bound on |dx|: the arm cannot reach farther than this from its planned posture anyway."""
     paper_row_jacobian: bool = False
@@ -106,6 +114,9 @@ class AdmittanceController:
     def step(self, dt_s: float, normal_force_n: float) -> float:
         """Advance by `dt_s` with the measured force along the normal (N, positive pressing); returns dx (m)."""
         c = self.config
+        if c.unilateral_below_n is not None and normal_force_n < c.unilateral_below_n:
+            self.filtered_force_n = min(self.filtered_force_n, max(0.0, normal_force_n))
+            self.yield_rate_mps = min(self.yield_rate_mps, 0.0)
         if c.force_filter_time_constant_s > 0.0:
             alpha = 1.0 - math.exp(-dt_s / c.force_filter_time_constant_s)
             self.filtered_force_n += alpha * (normal_force_n - self.filtered_force_n)
