@@ -144,8 +144,15 @@ class Plant:
         if self.rotor_act.tolist() != list(range(self.rotor_act[0], self.rotor_act[0] + N_ROTORS)):
             raise RuntimeError("the rotor actuators' activations must be contiguous")
         self._rotor_act_slice = slice(int(self.rotor_act[0]), int(self.rotor_act[0]) + N_ROTORS)
-        self.servo_actuators = np.array([m.actuator(NAMES.servo_actuator(i)).id for i in range(N_JOINTS)])
-        self.servo_act = np.array([m.actuator_actadr[a] for a in self.servo_actuators])
+        # The servos' actuators and activations as slices: read and written at the arm rate, where numpy's
+        # fancy indexing costs four times a slice.
+        servo_actuators = [m.actuator(NAMES.servo_actuator(i)).id for i in range(N_JOINTS)]
+        servo_act = [int(m.actuator_actadr[a]) for a in servo_actuators]
+        for ids in (servo_actuators, servo_act):
+            if ids != list(range(ids[0], ids[0] + N_JOINTS)):
+                raise RuntimeError("the servo actuators and their activations must be contiguous, in joint order")
+        self.servo_actuators = slice(servo_actuators[0], servo_actuators[0] + N_JOINTS)
+        self.servo_act = slice(servo_act[0], servo_act[0] + N_JOINTS)
 
     # --- commands ----------------------------------------------------------------------------------
 
