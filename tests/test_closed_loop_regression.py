@@ -44,8 +44,9 @@ def test_s2_paper_admittance_touches_lightly_and_safely(seed: int, tmp_path: Pat
     # Table 5's k_d = 1 N/m against a target 2 cm behind the wall: a light touch (measured 0.35 and 0.40 N peak).
     assert 0.1 <= contact["peak_force_n"] <= 1.0
     assert contact["max_penetration_m"] <= 0.002
-    # Not yet none (the issue's bar): measured 2 and 2 (as on the plant's true force), 4 and 6 on the true
-    # force before the admittance yielded only while the wall pushes (docs/design.md, decision 26).
+    # Not yet none (the issue's bar): measured 2 and 2, as many as on the plant's true force (1 and 4 there
+    # before the admittance yielded only while the wall pushes and the planner kept its margin,
+    # docs/design.md decisions 25-26).
     assert contact["contact_losses"] <= 4
     _assert_safe(m)
 
