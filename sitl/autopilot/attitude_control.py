@@ -12,8 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.geometry import Quat, quat_from_matrix_rows
-from companion.geometry import quat_product as _mul
+from companion.geometry import Quat, quat_from_matrix_rows, quat_product
 from sitl.autopilot.params import AutopilotParams
 
 
@@ -67,17 +66,17 @@ class AttitudeController:
     def update(self, q: np.ndarray, q_sp: Quat, yawspeed_radps: float = 0.0) -> tuple[float, float, float]:
         """Body-rate setpoint (rad/s, platform frame) for attitude `q` towards `q_sp` (both body-to-world)."""
         qa: Quat = tuple(q.tolist())
-        q_red = _mul(_shortest_rotation(_z_axis(qa), _z_axis(q_sp)), qa)
+        q_red = quat_product(_shortest_rotation(_z_axis(qa), _z_axis(q_sp)), qa)
         # Blend in only part of the remaining yaw rotation about the thrust axis.
-        q_mix = _mul(_conj(q_red), q_sp)
+        q_mix = quat_product(_conj(q_red), q_sp)
         if q_mix[0] < 0.0:
             q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
         w = min(1.0, max(-1.0, q_mix[0]))
         z = min(1.0, max(-1.0, q_mix[3]))
         yaw_part = (math.cos(self.yaw_weight * math.acos(w)), 0.0, 0.0, math.sin(self.yaw_weight * math.asin(z)))
-        q_target = _mul(q_red, yaw_part)
+        q_target = quat_product(q_red, yaw_part)
         n = math.sqrt(sum(c * c for c in q_target))
-        q_err = _mul(_conj(qa), (q_target[0] / n, q_target[1] / n, q_target[2] / n, q_target[3] / n))
+        q_err = quat_product(_conj(qa), (q_target[0] / n, q_target[1] / n, q_target[2] / n, q_target[3] / n))
         sign = 2.0 if q_err[0] >= 0.0 else -2.0
         # Yaw-rate feed-forward about the world z axis, expressed in the body frame (third row of R).
         qw, qx, qy, qz = qa

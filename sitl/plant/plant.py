@@ -49,6 +49,13 @@ class StartState:
     airborne: bool = True
 
 
+def _contiguous(ids: list[int], what: str) -> slice:
+    """`ids` as the slice they must form (the MJCF declares them in order, one after another)."""
+    if ids != list(range(ids[0], ids[0] + len(ids))):
+        raise RuntimeError(f"the MJCF must keep {what} contiguous, in order: {ids}")
+    return slice(ids[0], ids[0] + len(ids))
+
+
 @dataclass(frozen=True)
 class PlantState:
     """True state of the plant at one instant (world frame unless a name says otherwise)."""
@@ -140,19 +147,12 @@ class Plant:
         rotor_actuators = [m.actuator(NAMES.rotor_actuator(j)).id for j in range(N_ROTORS)]
         if rotor_actuators != list(range(N_ROTORS)):
             raise RuntimeError("the MJCF must declare the rotor actuators first, in rotor order")
-        self.rotor_act = np.array([m.actuator_actadr[a] for a in rotor_actuators])
-        if self.rotor_act.tolist() != list(range(self.rotor_act[0], self.rotor_act[0] + N_ROTORS)):
-            raise RuntimeError("the rotor actuators' activations must be contiguous")
-        self._rotor_act_slice = slice(int(self.rotor_act[0]), int(self.rotor_act[0]) + N_ROTORS)
-        # The servos' actuators and activations as slices: read and written at the arm rate, where numpy's
-        # fancy indexing costs four times a slice.
+        # Actuators and activations as slices: read and written at the control rates, where numpy's fancy
+        # indexing costs four times a slice.
+        self.rotor_act = _contiguous([int(m.actuator_actadr[a]) for a in rotor_actuators], "the rotor activations")
         servo_actuators = [m.actuator(NAMES.servo_actuator(i)).id for i in range(N_JOINTS)]
-        servo_act = [int(m.actuator_actadr[a]) for a in servo_actuators]
-        for ids in (servo_actuators, servo_act):
-            if ids != list(range(ids[0], ids[0] + N_JOINTS)):
-                raise RuntimeError("the servo actuators and their activations must be contiguous, in joint order")
-        self.servo_actuators = slice(servo_actuators[0], servo_actuators[0] + N_JOINTS)
-        self.servo_act = slice(servo_act[0], servo_act[0] + N_JOINTS)
+        self.servo_actuators = _contiguous(servo_actuators, "the servo actuators")
+        self.servo_act = _contiguous([int(m.actuator_actadr[a]) for a in servo_actuators], "the servo activations")
 
     # --- commands ----------------------------------------------------------------------------------
 
@@ -164,7 +164,7 @@ class Plant:
     @property
     def rotor_speed_radps(self) -> np.ndarray:
         """Actual rotor speeds, from the lagged thrusts (rad/s)."""
-        return np.sqrt(np.maximum(self.data.act[self._rotor_act_slice], 0.0) / self._k_thrust)
+        return np.sqrt(np.maximum(self.data.act[self.rotor_act], 0.0) / self._k_thrust)
 
     def command_servo_currents(self, current_a: np.ndarray) -> None:
         """Goal currents of the 4 servos (A); the servo model limits them."""

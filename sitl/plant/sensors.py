@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from typing import Generic, NamedTuple, TypeVar
 
 import mujoco
@@ -146,8 +145,7 @@ class MocapSensor(_Sensor[MocapFrame]):
         return MocapFrame(t_s, d.qpos[0:3] + noise[0:3], quat)
 
 
-@dataclass(frozen=True)
-class GnssFix:
+class GnssFix(NamedTuple):
     capture_time_s: float
     position_m: np.ndarray
     """Position in the world frame (the local frame PX4 would compute from latitude and longitude)."""
