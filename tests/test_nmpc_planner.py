@@ -223,6 +223,31 @@ def test_measured_state_inside_the_duct_bound(robot: RobotDescription, config: N
     assert planner.stats.relaxed == 1
 
 
+@pytest.mark.parametrize("normal", [(-1.0, 0.0, 0.0), (-0.8, 0.0, 0.6)])
+def test_guarded_approach_bounds_the_platform_speed_towards_the_wall(
+    robot: RobotDescription, model: RobotModel, config: NmpcConfig, normal: tuple[float, float, float]
+) -> None:
+    """BEYOND: with the arm reaching out (S2's posture at contact), the tool 4 cm in front of a wall
+    (facing it, or a slope below it) and the target 0.5 m beyond, the platform approaches the wall at
+    most at 3 mm/s + 3/s x (4 - 1) cm over the whole plan; unguarded, or with no distance given, faster."""
+    x = np.r_[0.0, 0.0, 1.0, 0.0, 0.0, 1.2, -1.34, 0.15]
+    n = np.asarray(normal)
+    tool = model.ee_position(np.r_[x[0:3], 0.0, 0.0, x[3], x[4:]])
+    wall = WallPlane(point_m=tool - 0.04 * n, normal=n)
+    target = tool - 0.5 * n
+    guard = {"approach_speed_at_wall_mps": 0.003, "approach_braking_per_s": 3.0, "approach_slow_distance_m": 0.01}
+    guarded = NmpcPlanner(robot, config.model_copy(update=guard))
+    plan = guarded.solve(x, np.zeros(2), target, np.zeros(8), wall, ee_wall_distance_m=0.04)
+    assert plan.status in (NmpcStatus.SOLVED, NmpcStatus.SOLVED_INACCURATE) and plan.max_violation <= TOL
+    towards_wall_mps = -(plan.u[:, 0:3] @ n)
+    assert towards_wall_mps.max() <= 0.003 + 3.0 * 0.03 + TOL
+    unguarded = guarded.solve(x, np.zeros(2), target, np.zeros(8), wall)
+    assert -(unguarded.u[0, 0:3] @ n) > 0.2
+    off = NmpcPlanner(robot, config.model_copy(update={"approach_speed_at_wall_mps": None}))
+    free = off.solve(x, np.zeros(2), target, np.zeros(8), wall, ee_wall_distance_m=0.04)
+    assert -(free.u[0, 0:3] @ n) > 0.2
+
+
 def test_without_a_wall_the_default_has_no_duct_wall_terms(robot: RobotDescription, config: NmpcConfig) -> None:
     """Design decision 17: no wall known, no virtual one. A target just ahead of the front ducts (inside
     the target plane's 0.215 m bound) is reached without the relaxed problem, which the paper's plane

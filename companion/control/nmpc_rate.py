@@ -27,6 +27,7 @@ class NmpcRatePlanner:
     def __init__(
         self, model: RobotModel, config: NmpcConfig, surface: SurfacePlane | None = None, target_preview: bool = True
     ) -> None:
+        self.model = model
         self.planner = NmpcPlanner(model.robot, config)
         self.config = config
         self.period_s = config.sample_time_s
@@ -40,7 +41,12 @@ class NmpcRatePlanner:
         self, t_s: float, state: IndependentState, targets: TargetTrajectory, u_previous: np.ndarray
     ) -> PlannerStep:
         horizon = targets.horizon(t_s, self.config.prediction_horizon_steps, self.period_s, self.target_preview)
-        result = self.planner.solve(state.x, state.roll_pitch_rad, horizon, u_previous, self.wall)
+        distance = None
+        if self.wall is not None:
+            distance = float(self.wall.normal @ (self.model.ee_position(state.xi) - self.wall.point_m))
+        result = self.planner.solve(
+            state.x, state.roll_pitch_rad, horizon, u_previous, self.wall, ee_wall_distance_m=distance
+        )
         self.last_result = result
         # A fallback is reported as such; the solver's own verdict (failed, deadline missed) is kept in
         # `last_result.solver_status`.

@@ -93,6 +93,16 @@ class NmpcConfig(StrictModel):
     max_joint_accel_radps2: Positive | None = None
     """The paper bounds no joint acceleration; None leaves it free."""
 
+    # --- guarded approach (BEYOND) -----------------------------------------------------------------
+    approach_speed_at_wall_mps: NonNegative | None = 0.003
+    """BEYOND, a guarded approach: with a wall known, the platform's speed towards it is bounded by this
+    plus `approach_braking_per_s` times the tool's distance to the wall beyond `approach_slow_distance_m`
+    (None: Table 4's bounds only). The bound holds over the whole horizon of a solve, from the measured
+    tool's distance. Why: the first touch stops the whole 6.9 kg vehicle, and the push back the wall
+    gives it is what takes the tool off again; the arm, not the platform, closes the last centimetre."""
+    approach_braking_per_s: Positive = 3.0
+    approach_slow_distance_m: NonNegative = 0.01
+
     # --- solver -----------------------------------------------------------------------------------
     solver: Literal["sqp", "ipopt"] = "sqp"
     """`sqp`: CasADi sqpmethod with a dense active-set QP (fast); `ipopt` for comparison."""

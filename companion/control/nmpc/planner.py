@@ -245,11 +245,9 @@ class NmpcPlanner:
         self._relaxed = solver_bundle(robot, cfg, relaxed=True) if cfg.relax_when_infeasible else None
         self._bounds = problem_bounds(self._hard.problem, robot, cfg)
         self._solver_bounds = SolverBounds.of(self._bounds.lbw, self._bounds.ubw, self._bounds.lbg, self._bounds.ubg)
-        if self._relaxed is not None:
-            rb = problem_bounds(self._relaxed.problem, robot, cfg)
-            self._relaxed_bounds: SolverBounds | None = SolverBounds.of(rb.lbw, rb.ubw, rb.lbg, rb.ubg)
-        else:
-            self._relaxed_bounds = None
+        self._relaxed_limits = problem_bounds(self._relaxed.problem, robot, cfg) if self._relaxed is not None else None
+        rb = self._relaxed_limits
+        self._relaxed_bounds = SolverBounds.of(rb.lbw, rb.ubw, rb.lbg, rb.ubg) if rb is not None else None
         self._weights = cfg.weight_vector()
         self._duct_offsets = robot.duct_centres_m
         self._rows = _RowIndex.of(self._n_p, self._n_m)
@@ -308,6 +306,7 @@ class NmpcPlanner:
         u_previous: np.ndarray,
         wall: WallPlane | None = None,
         deadline_s: float | None = None,
+        ee_wall_distance_m: float | None = None,
     ) -> NmpcResult:
         """Plan from the measured state.
 
@@ -315,14 +314,21 @@ class NmpcPlanner:
         (Np, 3): end-effector targets at k+1..k+Np, world frame (a (3,) target is held over the horizon).
         `u_previous` (8,): the input applied in the last period. `wall`: the plane of the wall; None uses the
         plane through each target point with normal -x_world (the paper's E29). `deadline_s` overrides the
-        configured deadline for this call (e.g. the time left in the control period).
+        configured deadline for this call (e.g. the time left in the control period). `ee_wall_distance_m`:
+        the measured tool's distance in front of `wall`, for the guarded approach (None: no guard).
         """
         start = time.perf_counter()
         deadline = self.config.deadline_s if deadline_s is None else float(deadline_s)
         x, rp, targets, u_prev = self._validated(x_measured, roll_pitch_rad, target_trajectory_m, u_previous)
         p = self._parameters(x, rp, targets, u_prev, wall)
         attempts: list[RawSolution] = []
-        assessed, solver_status = self._optimise(p, start, deadline, attempts)
+        hard, relaxed = self._solver_bounds, self._relaxed_bounds
+        speed = self._approach_speed_mps(wall, ee_wall_distance_m)
+        if wall is not None and speed is not None:
+            hard = _guarded(self._bounds, wall.normal, speed, self._n_m)
+            if self._relaxed_limits is not None:
+                relaxed = _guarded(self._relaxed_limits, wall.normal, speed, self._n_m)
+        assessed, solver_status = self._optimise(p, start, deadline, attempts, hard, relaxed)
         if assessed is not None and time.perf_counter() - start > deadline:
             assessed, solver_status = None, NmpcStatus.DEADLINE_MISSED
         if assessed is None:
@@ -335,16 +341,30 @@ class NmpcPlanner:
         self._count(result)
         return result
 
+    def _approach_speed_mps(self, wall: WallPlane | None, ee_wall_distance_m: float | None) -> float | None:
+        """The guarded approach's bound on the platform's speed towards the wall (None: no bound)."""
+        c = self.config
+        if c.approach_speed_at_wall_mps is None or wall is None or ee_wall_distance_m is None:
+            return None
+        beyond = max(0.0, ee_wall_distance_m - c.approach_slow_distance_m)
+        return c.approach_speed_at_wall_mps + c.approach_braking_per_s * beyond
+
     # --- optimisation ---------------------------------------------------------------------------------
 
     def _optimise(
-        self, p: np.ndarray, start: float, deadline_s: float, attempts: list[RawSolution]
+        self,
+        p: np.ndarray,
+        start: float,
+        deadline_s: float,
+        attempts: list[RawSolution],
+        hard: SolverBounds,
+        relaxed: SolverBounds | None,
     ) -> tuple[_Assessment | None, NmpcStatus]:
         w0, lam_w0, lam_g0 = self._warm_start()
         first: SolverKind = "ipopt" if self.config.solver == "ipopt" else "sqp"
         kinds: list[SolverKind] = [first] if first == "ipopt" else ["sqp", "sqp_gauss_newton"]
         for kind in kinds:
-            raw = self._hard.solver(kind).solve(w0, p, self._solver_bounds, lam_w0, lam_g0)
+            raw = self._hard.solver(kind).solve(w0, p, hard, lam_w0, lam_g0)
             attempts.append(raw)
             if raw.usable:
                 assessed = self._assess(self._inputs(raw.w), p)
@@ -352,10 +372,10 @@ class NmpcPlanner:
                     return assessed, NmpcStatus.SOLVED if raw.success else NmpcStatus.SOLVED_INACCURATE
             if time.perf_counter() - start > deadline_s:
                 return None, NmpcStatus.DEADLINE_MISSED
-        if self._relaxed is not None and self._relaxed_bounds is not None:
+        if self._relaxed is not None and relaxed is not None:
             n_s = self._relaxed.problem.n_slacks
             raw = self._relaxed.solver(first).solve(
-                np.r_[w0, np.zeros(n_s)], p, self._relaxed_bounds, np.r_[lam_w0, np.zeros(n_s)], lam_g0
+                np.r_[w0, np.zeros(n_s)], p, relaxed, np.r_[lam_w0, np.zeros(n_s)], lam_g0
             )
             attempts.append(raw)
             if raw.usable:
@@ -509,6 +529,20 @@ class NmpcPlanner:
             c["fallbacks_shifted"] += 1
         elif result.status is NmpcStatus.FALLBACK_HOLD:
             c["fallbacks_hold"] += 1
+
+
+def _guarded(bounds: Bounds, normal: np.ndarray, speed_mps: float, n_m: int) -> SolverBounds:
+    """The bounds with the platform's velocity towards the wall (-normal) at most `speed_mps`: each
+    component facing the wall gets its share |n_i| / sum |n| of the speed, so n . v >= -speed holds."""
+    lbw, ubw = bounds.lbw.copy(), bounds.ubw.copy()
+    share = speed_mps / float(np.abs(normal).sum())
+    for i in range(3):
+        component = slice(i, N_INPUTS * n_m, N_INPUTS)  # the platform's i-th velocity in every free input
+        if normal[i] > 1e-9:
+            lbw[component] = np.maximum(lbw[component], -share)
+        elif normal[i] < -1e-9:
+            ubw[component] = np.minimum(ubw[component], share)
+    return SolverBounds.of(lbw, ubw, bounds.lbg, bounds.ubg)
 
 
 def _shift_inputs(u: np.ndarray) -> np.ndarray:
