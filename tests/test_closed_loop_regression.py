@@ -38,16 +38,15 @@ def test_s1_step_arrives_in_time_with_little_overshoot(tmp_path: Path) -> None:
 # Seed 1 as well: without the planner's 5 mm duct-wall margin its ducts went 0.3 mm inside d_WE,min on S2
 # and 0.6 mm on S2-force-2N, where seed 0 kept 3 mm clear.
 @pytest.mark.parametrize("seed", [0, 1])
-def test_s2_paper_admittance_touches_lightly_and_safely(seed: int, tmp_path: Path) -> None:
+def test_s2_admittance_touches_lightly_and_stays_in_contact(seed: int, tmp_path: Path) -> None:
     contact = (m := _metrics("S2", tmp_path, seed))["contact"]
     assert contact["first_contact_s"] is not None
-    # Table 5's k_d = 1 N/m against a target 2 cm behind the wall: a light touch (measured 0.35 and 0.40 N peak).
-    assert 0.1 <= contact["peak_force_n"] <= 1.0
+    # Table 5's gains, the 0.5 N contact preload and the guarded approach (docs/design.md, decision 27):
+    # a light touch (measured 0.62 and 0.73 N peak) that settles near the preload (0.41 and 0.46 N).
+    assert 0.1 <= contact["peak_force_n"] <= 1.5
+    assert 0.25 <= contact["mean_force_last3s_n"] <= 0.75
     assert contact["max_penetration_m"] <= 0.002
-    # Not yet none (the issue's bar): measured 2 and 2, as many as on the plant's true force (1 and 4 there
-    # before the admittance yielded only while the wall pushes and the planner kept its margin,
-    # docs/design.md decisions 25-26).
-    assert contact["contact_losses"] <= 4
+    assert contact["contact_losses"] == 0  # the issue's bar (before the preload and the guard: 2 and 2)
     _assert_safe(m)
 
 
@@ -57,8 +56,8 @@ def test_s2_paper_admittance_touches_lightly_and_safely(seed: int, tmp_path: Pat
 def test_force_setpoint_mode_holds_the_requested_force(name: str, force_n: float, seed: int, tmp_path: Path) -> None:
     contact = (m := _metrics(name, tmp_path, seed))["contact"]
     assert contact["mean_force_last3s_n"] == pytest.approx(force_n, abs=0.1)
-    # At most the first touch's bounce: with the arm's gains through its inertia (docs/design.md, decision
-    # 21) the 1 N run leaves the wall once, for 0.16 s, 0.1 s after touching, then holds (2 N: none).
+    # At most the first touch's bounce (measured none since the guarded approach; before it, the 1 N run
+    # left the wall once, for 0.16 s, 0.1 s after touching).
     assert contact["contact_losses"] <= 1
-    assert contact["peak_force_n"] <= 2.0 * force_n  # measured 1.49 and 2.91 N
+    assert contact["peak_force_n"] <= 2.0 * force_n  # measured 1.55 and 3.01 N (seed 0)
     _assert_safe(m)

@@ -19,13 +19,43 @@ def _analytic_step(t: np.ndarray, force: float, m: float, b: float, k: float) ->
     return x_eq * (1 - (s2 * np.exp(s1 * t) - s1 * np.exp(s2 * t)) / (s2 - s1))
 
 
+@pytest.mark.parametrize("preload", [0.0, 0.5])
 @pytest.mark.parametrize("dt", [0.002, 0.01, 0.05])
-def test_admittance_matches_the_mass_spring_damper(dt: float) -> None:
-    """Table 5 (m 1, b 30, k 1), force filter off: exact at any step size."""
-    controller = AdmittanceController(AdmittanceConfig(force_filter_time_constant_s=0.0, max_yield_m=10.0))
+def test_admittance_matches_the_mass_spring_damper(dt: float, preload: float) -> None:
+    """Table 5 (m 1, b 30, k 1), force filter off, driven by f - preload: exact at any step size."""
+    config = AdmittanceConfig(force_filter_time_constant_s=0.0, max_yield_m=10.0, contact_preload_n=preload)
+    controller = AdmittanceController(config)
     t = np.arange(1, 401) * dt
     x = np.array([controller.step(dt, 1.5) for _ in t])
-    np.testing.assert_allclose(x, _analytic_step(t, 1.5, 1.0, 30.0, 1.0), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(x, _analytic_step(t, 1.5 - preload, 1.0, 30.0, 1.0), rtol=1e-9, atol=1e-12)
+
+
+def test_preload_holds_its_force_against_a_stiff_wall() -> None:
+    """f = k (c - x), the wall c = 2 cm behind the planned tool: the yield settles where f = preload + k_d x
+    (Table 5's k_d = 1 N/m), about the preload, instead of fading to k_d x. k = 200 N/m: a yield moving
+    a tool rigidly against a 2000 N/m wall rings with Table 5's b_d behind the 50 ms filter (loop gain
+    k / b_d = 67 1/s); in flight the arm's own compliance stands in series with the wall."""
+    controller = AdmittanceController(AdmittanceConfig(contact_preload_n=0.5))
+    k_wall, depth = 200.0, 0.02
+    x = 0.0
+    for _ in range(10_000):  # 20 s at 500 Hz
+        x = controller.step(0.002, max(0.0, k_wall * (depth - x)))
+    x_eq = (k_wall * depth - 0.5) / (k_wall + 1.0)
+    assert x == pytest.approx(x_eq, abs=1e-6)
+    assert k_wall * (depth - x) == pytest.approx(0.5 + x_eq, abs=1e-3)
+
+
+@pytest.mark.parametrize("setpoint", [None, 1.0])
+def test_out_of_contact_the_yield_never_reaches_out(setpoint: float | None) -> None:
+    """Neither the preload nor a force set-point drives the yield without contact: at rest it stays at
+    rest, and a yield left from a contact only relaxes (towards zero, never further into the wall)."""
+    controller = AdmittanceController(AdmittanceConfig(force_setpoint_n=setpoint))
+    for _ in range(2500):
+        controller.step(0.002, 0.0, in_contact=False)
+    assert controller.yield_m == 0.0
+    controller.yield_m = -0.01  # 1 cm into the wall when the contact was lost
+    yields = [controller.step(0.002, 0.0, in_contact=False) for _ in range(2500)]
+    assert min(yields) >= -0.01 and yields[-1] > -0.01
 
 
 def test_force_filter_is_first_order_with_the_table5_time_constant() -> None:

@@ -7,7 +7,9 @@ pseudo-inverse of the arm-only Jacobian row along the normal, Delta q_r = pinv(n
 
 BEYOND the paper (its future work): a force set-point mode, m_d dx'' + b_d dx' + k_d dx = f - f_d,
 with k_d = 0 by default there so that the yield integrates the force error until the contact force is
-f_d; and the normal is a parameter, so a slanted wall or a ceiling works the same way.
+f_d; a contact preload, the same equation with Table 5's gains and a small f_d, so that a contact is
+held rather than left to fade; and the normal is a parameter, so a slanted wall or a ceiling works the
+same way.
 
 Integrated exactly per step for a constant filtered force (a zero-order hold), so the discrete response
 matches the continuous one at any step size.
@@ -40,6 +42,13 @@ class AdmittanceConfig(StrictModel):
     """T_f of D(s) = 1 / (T_f s + 1)."""
     force_setpoint_n: float | None = None
     """BEYOND: regulate the contact force to this value (N); None is the paper's pure admittance."""
+    contact_preload_n: NonNegative = 0.5
+    """BEYOND: in the pure admittance, while in contact, the drive is f - preload (0: the paper's E43).
+    E43 with k_d = 1 N/m has no force of its own to hold: the force is b_d times the rate at which the
+    planner's nominal tool moves on into the wall, a few tenths of a newton that fade as the plan
+    settles, and the vehicle's own motion (a 6.9 kg body on a soft position loop, pushed back by the
+    touch) takes it to zero. With the preload the yield comes back into the wall at up to
+    preload / b_d whenever the force falls below it. Out of contact nothing is preloaded."""
     setpoint_stiffness_n_per_m: NonNegative = 0.0
     """k_d used in force set-point mode (0: integrate the force error until it vanishes)."""
     setpoint_damping_n_s_per_m: Positive = 45.0
@@ -111,9 +120,15 @@ class AdmittanceController:
         nothing worth computing."""
         return abs(self.yield_m) < 1e-9 and abs(self.yield_rate_mps) < 1e-9 and abs(self.filtered_force_n) < 1e-6
 
-    def step(self, dt_s: float, normal_force_n: float) -> float:
-        """Advance by `dt_s` with the measured force along the normal (N, positive pressing); returns dx (m)."""
+    def step(self, dt_s: float, normal_force_n: float, in_contact: bool = True) -> float:
+        """Advance by `dt_s` with the measured force along the normal (N, positive pressing); returns dx (m).
+
+        Out of contact (`in_contact` False) the force is taken as zero and neither the preload nor the
+        force set-point drives the yield: it relaxes by E43 alone and never reaches out on its own.
+        """
         c = self.config
+        if not in_contact:
+            normal_force_n = 0.0
         if c.unilateral_below_n is not None and normal_force_n < c.unilateral_below_n:
             self.filtered_force_n = min(self.filtered_force_n, max(0.0, normal_force_n))
             self.yield_rate_mps = min(self.yield_rate_mps, 0.0)
@@ -122,8 +137,9 @@ class AdmittanceController:
             self.filtered_force_n += alpha * (normal_force_n - self.filtered_force_n)
         else:
             self.filtered_force_n = normal_force_n
-        if c.force_setpoint_n is None:
-            drive, b, k = self.filtered_force_n, c.damping_n_s_per_m, c.stiffness_n_per_m
+        if c.force_setpoint_n is None or not in_contact:
+            preload = c.contact_preload_n if in_contact else 0.0
+            drive, b, k = self.filtered_force_n - preload, c.damping_n_s_per_m, c.stiffness_n_per_m
         else:
             drive, b, k = (
                 self.filtered_force_n - c.force_setpoint_n,

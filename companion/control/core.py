@@ -55,11 +55,11 @@ CONTACT_FEEDFORWARD_RAMP_S = 0.25
 
 
 class ContactConfig(StrictModel):
-    on_n: Positive = 0.2
+    on_n: Positive = 0.1
     """Contact declared above this normal force (N)..."""
     off_n: Positive = 0.05
     """...released below this one (N), each held for its time below."""
-    on_s: float = 0.004
+    on_s: float = 0.01
     off_s: float = 0.05
 
 
@@ -227,7 +227,7 @@ class ControlCore:
         if not in_contact and self.admittance.at_rest:
             return 0.0  # free flight: nothing to filter or integrate (the usual case, at 500 Hz)
         # Out of contact the admittance sees no force, so its yield relaxes back (Algorithm 1: dq = 0).
-        return self.admittance.step(dt, self.normal_force_n if in_contact else 0.0)
+        return self.admittance.step(dt, self.normal_force_n, in_contact)
 
     def joint_offsets_per_m(self) -> np.ndarray:
         """Joint offsets that move the tool one metre along the surface normal, away from it (E44's
@@ -239,6 +239,12 @@ class ControlCore:
         if not self.config.admittance_enabled:
             return np.zeros(4)
         return self._offset_row * self.admittance.yield_m
+
+    def joint_offset_rate_radps(self) -> np.ndarray:
+        """d/dt Delta q_r for the present yield rate."""
+        if not self.config.admittance_enabled:
+            return np.zeros(4)
+        return self._offset_row * self.admittance.yield_rate_mps
 
     def set_force_setpoint(self, force_n: float | None) -> None:
         """Switch the admittance between the paper's pure admittance (None) and force regulation."""
@@ -363,7 +369,8 @@ class ControlCore:
         platform, joints = self._references.at(t_s)
         offset = self.joint_offset_rad()
         if offset.any():
-            joints = JointReference(joints.q_rad + offset, joints.qdot_radps, joints.qddot_radps2)
+            rate = self.joint_offset_rate_radps()
+            joints = JointReference(joints.q_rad + offset, joints.qdot_radps + rate, joints.qddot_radps2)
         if self.config.contact_force_feedforward and self.contact.in_contact:
             platform = replace(platform, acceleration_mps2=platform.acceleration_mps2 + self.contact_reaction_mps2(t_s))
         return platform, joints
