@@ -915,7 +915,12 @@ def test_force_over_limit(fleet: Fleet) -> None:
     ft, f = forces(r)
     assert np.max(f[(ft > t - 0.5) & (ft < t + 0.5)]) > FORCE_LIMIT_N  # the spike, as the sensor read it
     assert np.all(f[ft > t + DEFAULTS.back_away_timeout_s] < FORCE_LIMIT_N), r.describe()
-    assert_no_wall_strike(r, spike=(t - 0.5, t + 0.5))
+    # The spike lasts 100 sensor samples, 0.2 s at 500 Hz but longer when a loaded machine delivers fewer
+    # (0.7 s seen): it ends where the run of readings above the limit that the trigger saw ends.
+    over = (ft > t - 0.5) & (f >= FORCE_LIMIT_N)
+    below_after = np.flatnonzero((ft > t) & ~over)
+    spike_end_s = float(ft[below_after[0]]) if below_after.size else t + 0.5
+    assert_no_wall_strike(r, spike=(t - 0.5, max(t + 0.5, spike_end_s)))
 
 
 def test_wall_too_close(fleet: Fleet) -> None:
