@@ -45,9 +45,9 @@ class AdmittanceConfig(StrictModel):
     contact_preload_n: NonNegative = 0.5
     """BEYOND: in the pure admittance, while in contact, the drive is f - preload (0: the paper's E43).
     E43 with k_d = 1 N/m has no force of its own to hold: the force is b_d times the rate at which the
-    planner's nominal tool moves on into the wall, a few tenths of a newton that fade as the plan
-    settles, and the vehicle's own motion (a 6.9 kg body on a soft position loop, pushed back by the
-    touch) takes it to zero. With the preload the yield comes back into the wall at up to
+    planner's nominal tool moves on into the wall (0.1-0.15 N on S2, fading as the plan settles), and
+    the vehicle's own motion (a 6.9 kg body on a soft position loop, pushed back by the touch) takes it
+    to zero. With the preload the yield comes back into the wall at up to
     preload / b_d whenever the force falls below it. Out of contact nothing is preloaded."""
     setpoint_stiffness_n_per_m: NonNegative = 0.0
     """k_d used in force set-point mode (0: integrate the force error until it vanishes)."""
