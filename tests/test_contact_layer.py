@@ -30,7 +30,7 @@ def test_admittance_matches_the_mass_spring_damper(dt: float, preload: float) ->
     np.testing.assert_allclose(x, _analytic_step(t, 1.5 - preload, 1.0, 30.0, 1.0), rtol=1e-9, atol=1e-12)
 
 
-def test_preload_holds_its_force_against_a_stiff_wall() -> None:
+def test_preload_holds_its_force_against_a_wall() -> None:
     """f = k (c - x), the wall c = 2 cm behind the planned tool: the yield settles where f = preload + k_d x
     (Table 5's k_d = 1 N/m), about the preload, instead of fading to k_d x. k = 200 N/m: a yield moving
     a tool rigidly against a 2000 N/m wall rings with Table 5's b_d behind the 50 ms filter (loop gain
