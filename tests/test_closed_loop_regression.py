@@ -42,7 +42,7 @@ def test_s2_admittance_touches_lightly_and_stays_in_contact(seed: int, tmp_path:
     contact = (m := _metrics("S2", tmp_path, seed))["contact"]
     assert contact["first_contact_s"] is not None
     # Table 5's gains, the 0.5 N contact preload and the guarded approach (docs/design.md, decision 27):
-    # a light touch (measured 0.62 and 0.73 N peak) that settles near the preload (0.41 and 0.46 N).
+    # a light touch (measured 0.62 and 0.74 N peak) that settles near the preload (0.41 and 0.46 N).
     assert 0.1 <= contact["peak_force_n"] <= 1.5
     assert 0.25 <= contact["mean_force_last3s_n"] <= 0.75
     assert contact["max_penetration_m"] <= 0.002

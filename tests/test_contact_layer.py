@@ -100,6 +100,22 @@ def test_contact_detector_hysteresis() -> None:
     assert not on[-1]  # 100 ms below 0.05 N: released
 
 
+def test_contact_detector_on_the_filtered_force_counts_a_graze_but_not_noise() -> None:
+    """The control core's detector (0.05 N on, 0.02 N off, judged on the force low-passed with D(s)'s
+    50 ms): a 0.1 N graze of 80 ms is a contact, the raw 0.1 N for 10 ms test missed it; 20 s of S5's
+    sensor noise (0.05 N, 1 sigma, 500 Hz) with no force is never one; a contact ends after the force
+    goes."""
+    rng = np.random.default_rng(0)
+    noisy = ContactDetector(on_n=0.05, off_n=0.02, on_s=0.004, off_s=0.05, filter_time_constant_s=0.05)
+    assert not any(noisy.update(k * 0.002, float(rng.normal(0.0, 0.05))) for k in range(10_000))
+    graze = ContactDetector(on_n=0.05, off_n=0.02, on_s=0.004, off_s=0.05, filter_time_constant_s=0.05)
+    raw = ContactDetector(on_n=0.1, off_n=0.05, on_s=0.01, off_s=0.05)
+    force = [0.1 * math.sin(math.pi * k / 40) if k < 40 else 0.0 for k in range(200)]  # 80 ms half-sine
+    seen = [graze.update(k * 0.002, f) for k, f in enumerate(force)]
+    assert any(seen) and not seen[-1]
+    assert not any(raw.update(k * 0.002, f) for k, f in enumerate(force))
+
+
 def test_joint_offsets_are_the_minimum_norm_solutions() -> None:
     rng = np.random.default_rng(0)
     J = rng.normal(size=(3, 4))

@@ -178,19 +178,37 @@ def joint_offsets(
 
 
 class ContactDetector:
-    """Contact with hysteresis: on above `on_n` for `on_s`, off below `off_n` for `off_s`."""
+    """Contact with hysteresis: on above `on_n` for `on_s`, off below `off_n` for `off_s`, judged on the
+    force low-passed with `filter_time_constant_s` (0: the force as measured)."""
 
-    def __init__(self, on_n: float = 0.2, off_n: float = 0.05, on_s: float = 0.004, off_s: float = 0.05) -> None:
+    def __init__(
+        self,
+        on_n: float = 0.2,
+        off_n: float = 0.05,
+        on_s: float = 0.004,
+        off_s: float = 0.05,
+        filter_time_constant_s: float = 0.0,
+    ) -> None:
         if not off_n < on_n:
             raise ValueError("the release threshold must be below the contact threshold")
         self.on_n, self.off_n, self.on_s, self.off_s = on_n, off_n, on_s, off_s
+        self.filter_time_constant_s = filter_time_constant_s
+        self.filtered_n = 0.0
         self.in_contact = False
         self.changed_s = -math.inf
         """When `in_contact` last changed (s)."""
         self._since_s: float | None = None
+        self._last_s: float | None = None
 
     def update(self, t_s: float, normal_force_n: float) -> bool:
-        crossing = normal_force_n > self.on_n if not self.in_contact else normal_force_n < self.off_n
+        if self.filter_time_constant_s > 0.0 and self._last_s is not None:
+            alpha = 1.0 - math.exp(-max(0.0, t_s - self._last_s) / self.filter_time_constant_s)
+            self.filtered_n += alpha * (normal_force_n - self.filtered_n)
+        else:
+            self.filtered_n = normal_force_n
+        self._last_s = t_s
+        force = self.filtered_n
+        crossing = force > self.on_n if not self.in_contact else force < self.off_n
         if not crossing:
             self._since_s = None
         elif self._since_s is None:

@@ -44,6 +44,7 @@ from companion.model.rigid_body import PlatformMotion, RobotModel
 from companion.yamlconfig import StrictModel
 
 Positive = Annotated[float, pydantic.Field(gt=0.0)]
+NonNegative = Annotated[float, pydantic.Field(ge=0.0)]
 
 PlannerName = Literal["holder", "nmpc", "clik", "two-stage"]
 # The contact geometry (the normal in the sensor frame, the arm Jacobian for E44) is refreshed at most
@@ -55,12 +56,16 @@ CONTACT_FEEDFORWARD_RAMP_S = 0.25
 
 
 class ContactConfig(StrictModel):
-    on_n: Positive = 0.1
+    on_n: Positive = 0.05
     """Contact declared above this normal force (N)..."""
-    off_n: Positive = 0.05
-    """...released below this one (N), each held for its time below."""
-    on_s: float = 0.01
+    off_n: Positive = 0.02
+    """...released below this one (N), each held for its time below..."""
+    on_s: float = 0.004
     off_s: float = 0.05
+    filter_time_constant_s: NonNegative = 0.05
+    """...both judged on the force low-passed with this time constant (D(s)'s, Table 5). At 500 Hz that
+    divides white sensor noise by about seven, so a 0.1 N graze counts and noise does not (S5's 0.05 N
+    becomes 0.007 N); on the raw force, 0.1 N for 10 ms missed grazes that then lost the wall."""
 
 
 class ControlCoreConfig(StrictModel):
@@ -172,7 +177,7 @@ class ControlCore:
         self.arm = ArmController(model, config.arm)
         self.admittance = AdmittanceController(config.admittance)
         c = config.contact
-        self.contact = ContactDetector(c.on_n, c.off_n, c.on_s, c.off_s)
+        self.contact = ContactDetector(c.on_n, c.off_n, c.on_s, c.off_s, c.filter_time_constant_s)
         self.holder = holder
         self.rate_planner = rate_planner
         self.two_stage: TwoStagePlanner | None = None
