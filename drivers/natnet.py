@@ -677,8 +677,11 @@ class NatNetClient:
                 self._last_heard_s = self._clock()  # one attempt per silence period
             try:
                 if self._renegotiate:
-                    self._renegotiate = False
+                    # Frames stay dropped until the bitstream is settled: cleared before the exchange, the
+                    # frames in between were parsed with the restarted server's version, and once it had
+                    # switched, in the wrong one. A failed exchange is tried again on the next pass.
                     await self._negotiate()
+                    self._renegotiate = False
                     self._models_stale = True
                 if self._models_stale:
                     self._models_stale = False
