@@ -71,6 +71,13 @@ class AdmittanceConfig(StrictModel):
     False: yield purely along the normal (see `joint_offsets`)."""
 
 
+def low_pass(previous: float, value: float, dt_s: float, time_constant_s: float) -> float:
+    """One step of D(s) = 1 / (T s + 1) for `value` held over `dt_s` (exact); T = 0 passes the value."""
+    if time_constant_s <= 0.0:
+        return value
+    return previous + (1.0 - math.exp(-dt_s / time_constant_s)) * (value - previous)
+
+
 def _second_order_step(
     x: float, v: float, force: float, m: float, b: float, k: float, dt: float
 ) -> tuple[float, float]:
@@ -132,11 +139,7 @@ class AdmittanceController:
         if c.unilateral_below_n is not None and normal_force_n < c.unilateral_below_n:
             self.filtered_force_n = min(self.filtered_force_n, max(0.0, normal_force_n))
             self.yield_rate_mps = min(self.yield_rate_mps, 0.0)
-        if c.force_filter_time_constant_s > 0.0:
-            alpha = 1.0 - math.exp(-dt_s / c.force_filter_time_constant_s)
-            self.filtered_force_n += alpha * (normal_force_n - self.filtered_force_n)
-        else:
-            self.filtered_force_n = normal_force_n
+        self.filtered_force_n = low_pass(self.filtered_force_n, normal_force_n, dt_s, c.force_filter_time_constant_s)
         if c.force_setpoint_n is None or not in_contact:
             preload = c.contact_preload_n if in_contact else 0.0
             drive, b, k = self.filtered_force_n - preload, c.damping_n_s_per_m, c.stiffness_n_per_m
@@ -201,11 +204,11 @@ class ContactDetector:
         self._last_s: float | None = None
 
     def update(self, t_s: float, normal_force_n: float) -> bool:
-        if self.filter_time_constant_s > 0.0 and self._last_s is not None:
-            alpha = 1.0 - math.exp(-max(0.0, t_s - self._last_s) / self.filter_time_constant_s)
-            self.filtered_n += alpha * (normal_force_n - self.filtered_n)
-        else:
+        if self._last_s is None:
             self.filtered_n = normal_force_n
+        else:
+            dt_s = max(0.0, t_s - self._last_s)
+            self.filtered_n = low_pass(self.filtered_n, normal_force_n, dt_s, self.filter_time_constant_s)
         self._last_s = t_s
         force = self.filtered_n
         crossing = force > self.on_n if not self.in_contact else force < self.off_n
