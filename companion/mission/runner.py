@@ -215,6 +215,16 @@ class MissionRunner:
                 return False
             self._request(obs.t_s, out, FcRequest.ARM)
             return False
+        if self._phase == "start":
+            self._phase = "climb"
+            if not obs.landed and obs.mode in ("AUTO_LOITER", "OFFBOARD"):
+                # Flying when the step starts (the companion restarted in the air, or the autopilot kept
+                # the vehicle after a failsafe): the take-off point is unknown, and altitude_m above
+                # here would climb that much more, towards the geofence. Hold here, as PX4 does when
+                # it is already above its take-off altitude.
+                self._event(obs.t_s, f"take-off: already airborne at z {obs.platform_position_m[2]:.2f} m, holding")
+                self._hold_here(obs)
+                return True
         altitude = self.home_m[2] + step.takeoff.altitude_m
         if obs.platform_position_m[2] >= altitude - TAKEOFF_TOLERANCE_M and obs.mode in ("AUTO_LOITER", "OFFBOARD"):
             self._hold_here(obs)
