@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from companion.control.nmpc.bench import ProblemInstance, benchmark
+from companion.control.nmpc.bench import ProblemInstance, benchmark, start_state
 from companion.control.nmpc.config import NmpcConfig
 from companion.control.nmpc.planner import NmpcInputError, NmpcPlanner, NmpcResult, NmpcStatus, WallPlane
 from companion.model.rigid_body import RobotModel
@@ -316,3 +316,35 @@ def test_paper_exact_preset() -> None:
     assert NmpcConfig.paper_exact(prediction_horizon_steps=12).prediction_horizon_steps == 12
     with pytest.raises(ValueError, match="control_horizon_steps"):
         NmpcConfig(prediction_horizon_steps=2, control_horizon_steps=3)
+
+
+def test_solves_after_ones_from_a_limp_arm_are_unharmed(robot: RobotDescription) -> None:
+    """BEYOND (seen in the soak): after solves from joints outside their limits (the arm gone limp on a
+    servo bus timeout), every later solve of the same cached solvers, fresh planners included, stopped
+    after one iteration at its initial guess: the planner held still for the rest of the process. A solve
+    that does not converge now leaves a fresh QP solver behind. The sequence is the one that showed it,
+    with the runtime's configuration (its 50 ms deadline cuts the first limp solve short)."""
+    x = start_state(robot, (0.09, 0.0, 1.09))
+    wall = WallPlane(point_m=np.array([0.55, 0.0, 0.0]), normal=np.array([-1.0, 0.0, 0.0]))
+    target = np.array([0.5, 0.0, 0.89])
+
+    def solve(planner: NmpcPlanner, state: np.ndarray, u_previous: np.ndarray, distance_m: float) -> NmpcResult:
+        return planner.solve(state, np.zeros(2), target, u_previous, wall, ee_wall_distance_m=distance_m)
+
+    still, moving = np.zeros(8), np.zeros(8)
+    moving[0], moving[5] = 0.5, 2.0  # platform towards the wall, joint 2 swinging
+    limp = x.copy()
+    limp[4:] = (0.0, 0.43, -2.63, 1.57)  # joint 2 fallen 1.1 rad, joint 3 past its limit
+    first = NmpcPlanner(robot, NmpcConfig())
+    reference = [solve(first, x, still, 0.13) for _ in range(3)][-1]
+    assert reference.status == NmpcStatus.SOLVED
+    for _ in range(3):
+        solve(first, x, moving, 0.0)
+    second = NmpcPlanner(robot, NmpcConfig())
+    for state in [x] * 3 + [limp] * 4 + [x] * 2:  # the arm recovers
+        solve(second, state, still, 0.13)
+    unbounded = NmpcConfig(deadline_s=1e6)
+    for planner in (second, NmpcPlanner(robot, unbounded)):
+        after = planner.solve(x, np.zeros(2), target, still, wall, ee_wall_distance_m=0.13, deadline_s=1e6)
+        assert after.status == NmpcStatus.SOLVED and after.iterations >= 2
+        assert np.allclose(after.u[0], reference.u[0], atol=1e-4)

@@ -34,6 +34,16 @@ from companion.robot.description import RobotDescription
 
 SolverKind = Literal["sqp", "sqp_gauss_newton", "ipopt"]
 
+
+class _Discard(io.TextIOBase):
+    """A text stream that drops what it is given."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+_QUIET = _Discard()
+
 # CasADi return statuses that still leave a usable iterate (checked for feasibility by the caller).
 _INACCURATE_STATUSES = frozenset(
     {"Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level"}
@@ -82,9 +92,26 @@ class NlpSolver:
     def __init__(self, problem: NmpcProblem, config: NmpcConfig, kind: SolverKind, functions: dict[str, ca.Function]):
         self.problem = problem
         self.kind = kind
+        self._config = config
+        self._functions = functions
+        self._solver = self._build()
+        self.rebuilds = 0
+        """How often a solve that did not converge had the nlpsol built anew (see `_rebuild`)."""
+
+    def _build(self) -> ca.Function:
         # qpOASES prints its licence banner when it is constructed; the NMPC never prints.
         with contextlib.redirect_stdout(io.StringIO()):
-            self._solver = _make_nlpsol(problem, config, kind, functions)
+            return _make_nlpsol(self.problem, self._config, self.kind, self._functions)
+
+    def _rebuild(self) -> None:
+        """A fresh nlpsol after a solve that did not converge. qpOASES hot-starts each QP from the last
+        one's working set, and after some failures that state stays broken: after solves from joints
+        outside their limits (an arm gone limp), every later solve of that nlpsol, fresh planners
+        included, stopped after one iteration (Search_Direction_Becomes_Too_Small) at its initial guess,
+        and the soak's planner held still for whole missions. With the compiled functions a rebuild costs
+        about 1.5 ms."""
+        self._solver = self._build()
+        self.rebuilds += 1
 
     def solve(
         self, w0: np.ndarray, p: np.ndarray, bounds: SolverBounds, lam_w0: np.ndarray, lam_g0: np.ndarray
@@ -93,13 +120,20 @@ class NlpSolver:
         try:
             b = bounds
             args = [ca.DM(w0), ca.DM(p), b.lbw, b.ubw, b.lbg, b.ubg, ca.DM(lam_w0), ca.DM(lam_g0)]
-            out = self._solver.call(args)
+            # A rebuilt qpOASES prints its failures on stdout (the first one does not); the planner's
+            # thread swaps stdout only then, and nothing else prints while the robot flies.
+            quiet = contextlib.redirect_stdout(_QUIET) if self.rebuilds else contextlib.nullcontext()
+            with quiet:
+                out = self._solver.call(args)
             stats = self._solver.stats()
         except RuntimeError as exc:  # a NaN in an evaluation, a QP solver exception
+            self._rebuild()
             return _failed(w0, lam_w0, lam_g0, f"exception: {exc}", start_wall, start_cpu)
         wall, cpu = time.perf_counter() - start_wall, time.thread_time() - start_cpu
         status, iterations = str(stats.get("return_status", "")), int(stats.get("iter_count", 0))
         success = bool(stats.get("success", False))
+        if not success:
+            self._rebuild()
         w = np.asarray(out[0].full(), float).ravel()
         finite = bool(np.all(np.isfinite(w)))
         return RawSolution(
