@@ -328,23 +328,28 @@ def test_solves_after_ones_from_a_limp_arm_are_unharmed(robot: RobotDescription)
     wall = WallPlane(point_m=np.array([0.55, 0.0, 0.0]), normal=np.array([-1.0, 0.0, 0.0]))
     target = np.array([0.5, 0.0, 0.89])
 
-    def solve(planner: NmpcPlanner, state: np.ndarray, u_previous: np.ndarray, distance_m: float) -> NmpcResult:
-        return planner.solve(state, np.zeros(2), target, u_previous, wall, ee_wall_distance_m=distance_m)
+    def solve(
+        planner: NmpcPlanner,
+        state: np.ndarray,
+        u_previous: np.ndarray,
+        distance_m: float,
+        deadline_s: float | None = None,
+    ) -> NmpcResult:
+        return planner.solve(state, np.zeros(2), target, u_previous, wall, deadline_s, ee_wall_distance_m=distance_m)
 
     still, moving = np.zeros(8), np.zeros(8)
     moving[0], moving[5] = 0.5, 2.0  # platform towards the wall, joint 2 swinging
     limp = x.copy()
     limp[4:] = (0.0, 0.43, -2.63, 1.57)  # joint 2 fallen 1.1 rad, joint 3 past its limit
     first = NmpcPlanner(robot, NmpcConfig())
-    reference = [solve(first, x, still, 0.13) for _ in range(3)][-1]
+    reference = [solve(first, x, still, 0.13, deadline_s=1e6) for _ in range(3)][-1]  # checked: no deadline
     assert reference.status == NmpcStatus.SOLVED
     for _ in range(3):
         solve(first, x, moving, 0.0)
     second = NmpcPlanner(robot, NmpcConfig())
     for state in [x] * 3 + [limp] * 4 + [x] * 2:  # the arm recovers
         solve(second, state, still, 0.13)
-    unbounded = NmpcConfig(deadline_s=1e6)
-    for planner in (second, NmpcPlanner(robot, unbounded)):
-        after = planner.solve(x, np.zeros(2), target, still, wall, ee_wall_distance_m=0.13, deadline_s=1e6)
+    for planner in (second, NmpcPlanner(robot, NmpcConfig())):
+        after = solve(planner, x, still, 0.13, deadline_s=1e6)
         assert after.status == NmpcStatus.SOLVED and after.iterations >= 2
         assert np.allclose(after.u[0], reference.u[0], atol=1e-4)
