@@ -212,6 +212,8 @@ class CompanionRuntime:
         """Runtime time at which the control core first detected contact with the wall (None: not yet)."""
         self._stop = asyncio.Event()
         self._exit_code = EXIT_OK
+        self._fc_requests: set[asyncio.Task[None]] = set()
+        """Flight-controller requests still waiting for their acknowledgement (see `_request_fc`)."""
         self._planner_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
         self._last_command: ServoCommand | None = None
         self.recorder = RuntimeRecorder(None, RunInfo("flight"), self.robot)
@@ -447,7 +449,7 @@ class CompanionRuntime:
             for request, argument in out.requests:
                 if request == FcRequest.OFFBOARD and self._offboard_taken:
                     continue  # someone else took the vehicle out of OFFBOARD: never fight for it (OFFBOARD_DROPPED)
-                asyncio.create_task(self._send_request(request, argument), name=f"fc-{request.value}")  # noqa: RUF006
+                self._request_fc(request, argument)
             if out.state in (RunnerState.DONE, RunnerState.ABORTED):
                 self.report.mission_outcome = out.state.value
                 self._exit_code = EXIT_OK if out.state == RunnerState.DONE else EXIT_MISSION_FAILED
@@ -480,6 +482,21 @@ class CompanionRuntime:
             in_contact=self.core.contact.in_contact,
             normal_force_n=self.core.normal_force_n,
         )
+
+    def _request_fc(self, request: FcRequest, argument: float | None) -> None:
+        """Send a flight-controller request without holding up the loop that asked. The task is kept until
+        it ends, so one still waiting for its acknowledgement when the run stops is cancelled with the run
+        (seen in the soak: an ARM left pending by an autopilot reboot outlived its runtime)."""
+        task = asyncio.create_task(self._send_request(request, argument), name=f"fc-{request.value}")
+        self._fc_requests.add(task)
+        task.add_done_callback(self._fc_requests.discard)
+
+    async def _cancel_fc_requests(self) -> None:
+        """Cancel the requests still waiting (the command went out; only the wait for its answer ends)."""
+        pending = list(self._fc_requests)
+        for task in pending:
+            task.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
 
     async def _send_request(self, request: FcRequest, argument: float | None) -> None:
         assert self.link is not None
@@ -523,7 +540,7 @@ class CompanionRuntime:
             self._streaming = decision.stream_setpoints
             observation = self._observe()
             for request in self.failsafe.requests(snapshot.t_s, observation.mode, observation.armed):
-                asyncio.create_task(self._send_request(request, None), name=f"fc-{request.value}")  # noqa: RUF006
+                self._request_fc(request, None)
             if self.failsafe.finished(observation.armed, snapshot.sigterm):
                 self.request_stop(f"failsafe {decision.state.name} done")
 
@@ -606,6 +623,7 @@ class CompanionRuntime:
             async with contextlib.AsyncExitStack() as stack:
                 stack.callback(self._planner_pool.shutdown, wait=False, cancel_futures=True)
                 await self._bring_up(stack)
+                stack.push_async_callback(self._cancel_fc_requests)  # unwound before the links close
                 self.notifier.ready("links up")
                 self._event("ready")
                 try:
