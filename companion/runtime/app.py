@@ -492,7 +492,8 @@ class CompanionRuntime:
         task.add_done_callback(self._fc_requests.discard)
 
     async def _cancel_fc_requests(self) -> None:
-        """Cancel the requests still waiting (the command went out; only the wait for its answer ends)."""
+        """Cancel the requests still waiting: a command already sent stays sent; its resends and the wait
+        for its answer end, as they would when the process exits."""
         pending = list(self._fc_requests)
         for task in pending:
             task.cancel()
