@@ -29,7 +29,8 @@ WALL_X_M = 0.55
 
 
 class RecordingCore:
-    """What the runner asks of the control core: the targets it sets."""
+    """What the runner asks of the control core: the targets it sets; the arm is deployed already (also
+    the take-off step's fake, tests/test_mission_takeoff.py)."""
 
     def __init__(self) -> None:
         self.targets: list[tuple[float, ...]] = []
@@ -39,6 +40,9 @@ class RecordingCore:
 
     def set_force_setpoint(self, force_n: float | None) -> None:
         pass
+
+    def deploy_arm(self, t_s: float) -> bool:
+        return True
 
 
 def runner(tmp_path: Path) -> tuple[MissionRunner, RecordingCore]:

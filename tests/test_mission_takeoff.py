@@ -6,12 +6,12 @@ autopilot kept the vehicle) holds where it is instead of climbing altitude_m mor
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from companion.mission.runner import FcRequest, MissionInputs, MissionOutputs, MissionRunner
 from companion.mission.schema import load_mission
+from tests.test_mission_approach import RecordingCore
 
 MISSION = """\
 kind: mission
@@ -25,22 +25,6 @@ steps:
 GROUND_Z_M = 0.34
 """The platform's height standing on its landing gear (m)."""
 EE_OFFSET_M = np.array([0.3, 0.0, 0.1])
-
-
-class RecordingCore:
-    """What the runner asks of the control core: the targets it sets; the arm is deployed already."""
-
-    def __init__(self) -> None:
-        self.targets: list[tuple[float, ...]] = []
-
-    def set_targets(self, trajectory: Any) -> None:
-        self.targets.append(tuple(trajectory.points_m[-1]))
-
-    def set_force_setpoint(self, force_n: float | None) -> None:
-        pass
-
-    def deploy_arm(self, t_s: float) -> bool:
-        return True
 
 
 def runner(tmp_path: Path, platform_m: np.ndarray) -> tuple[MissionRunner, RecordingCore]:
