@@ -45,6 +45,8 @@ ABORT_BACKOFF_M = 0.25
 ABORT_BACKOFF_S = 6.0
 # How far below the take-off altitude still counts as "taken off" (m).
 TAKEOFF_TOLERANCE_M = 0.15
+# The flight controller's modes in which a take-off counts as done: it holds the vehicle, or the companion does.
+HOLDING_MODES = ("AUTO_LOITER", "OFFBOARD")
 # Target depth behind the surface while regulating a contact force: the planner keeps pressing and the
 # admittance's force set-point decides how hard (m).
 FORCE_MODE_PRESS_DEPTH_M = 0.02
@@ -217,7 +219,7 @@ class MissionRunner:
             return False
         if self._phase == "start":
             self._phase = "climb"
-            if not obs.landed and obs.mode in ("AUTO_LOITER", "OFFBOARD"):
+            if not obs.landed and obs.mode in HOLDING_MODES:
                 # Flying when the step starts (the companion restarted in the air, or the autopilot kept
                 # the vehicle after a failsafe): the take-off point is unknown, and altitude_m above
                 # here would climb that much more, towards the geofence. Hold here, as PX4 does when
@@ -226,7 +228,7 @@ class MissionRunner:
                 self._hold_here(obs)
                 return True
         altitude = self.home_m[2] + step.takeoff.altitude_m
-        if obs.platform_position_m[2] >= altitude - TAKEOFF_TOLERANCE_M and obs.mode in ("AUTO_LOITER", "OFFBOARD"):
+        if obs.platform_position_m[2] >= altitude - TAKEOFF_TOLERANCE_M and obs.mode in HOLDING_MODES:
             self._hold_here(obs)
             return True
         if obs.mode != "AUTO_TAKEOFF":
