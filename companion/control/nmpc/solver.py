@@ -34,16 +34,6 @@ from companion.robot.description import RobotDescription
 
 SolverKind = Literal["sqp", "sqp_gauss_newton", "ipopt"]
 
-
-class _Discard(io.TextIOBase):
-    """A text stream that drops what it is given."""
-
-    def write(self, text: str) -> int:
-        return len(text)
-
-
-_QUIET = _Discard()
-
 # CasADi return statuses that still leave a usable iterate (checked for feasibility by the caller).
 _INACCURATE_STATUSES = frozenset(
     {"Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level"}
@@ -122,7 +112,7 @@ class NlpSolver:
             args = [ca.DM(w0), ca.DM(p), b.lbw, b.ubw, b.lbg, b.ubg, ca.DM(lam_w0), ca.DM(lam_g0)]
             # A rebuilt qpOASES prints its failures on stdout (the first one does not); the planner's
             # thread swaps stdout only then, and nothing else prints while the robot flies.
-            quiet = contextlib.redirect_stdout(_QUIET) if self.rebuilds else contextlib.nullcontext()
+            quiet = contextlib.redirect_stdout(io.StringIO()) if self.rebuilds else contextlib.nullcontext()
             with quiet:
                 out = self._solver.call(args)
             stats = self._solver.stats()
